@@ -1,0 +1,670 @@
+"""The routes of API v1: thin adapters over the store, the job records and Celery."""
+
+from __future__ import annotations
+
+import email.message
+import io
+import json
+import math
+import re
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Annotated, Literal
+
+import numpy as np
+import redis
+from celery import Celery, chain
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from volseg.params import Spec, eigen_key, grid_key, segmentation_key
+
+from . import schemas as S
+from .jobs import JobRecord, JobStore, new_job_id
+from .problems import PROBLEM_MEDIA_TYPE, Problem, ProblemDetail, spec_validation_error
+from .settings import STAGES, Settings
+from .store import ArtifactNotFound, ArtifactStore, CorruptArtifact
+
+#: Media types of the binary results.
+NPY = "application/x-npy"
+NRRD = "application/x-nrrd"
+PLY = "application/x-ply"
+CSV = "text/csv"
+
+#: Raw-body Content-Types that name a format, and the ones that leave it to the filename or content.
+_CONTENT_TYPE_FORMATS = {
+    "application/ply": "ply", "application/x-ply": "ply", "model/ply": "ply", "model/x-ply": "ply",
+    "text/csv": "csv", "application/csv": "csv",
+    "application/x-npy": "npy", "application/npy": "npy",
+    "model/off": "off", "application/off": "off", "application/x-off": "off",
+    "text/x-xyz": "xyz", "chemical/x-xyz": "xyz",
+}
+_NEUTRAL_CONTENT_TYPES = {"application/octet-stream", "text/plain", ""}
+
+
+@dataclass
+class Services:
+    """What the routes need, made once by the app factory (see ``service.app``)."""
+
+    settings: Settings
+    store: ArtifactStore
+    jobs: JobStore
+    redis: redis.Redis
+    celery: Celery
+    broker_label: str = "redis"
+
+
+def services(request: Request) -> Services:
+    return request.app.state.services
+
+
+Svc = Annotated[Services, Depends(services)]
+JobId = Annotated[str, Path(pattern=S.JOB_ID, description="Job id (from `POST /v1/jobs`).",
+                            examples=[S.EXAMPLE_JOB_ID])]
+CloudId = Annotated[str, Path(pattern=S.HEX64, description="Cloud id (SHA-256 of its points).",
+                              examples=[S.EXAMPLE_CLOUD_ID])]
+
+
+def _problems(*statuses: int) -> dict:
+    desc = {
+        400: "Malformed request or cloud file.",
+        404: "No such resource.",
+        409: "The result is not available in the job's current state.",
+        413: "Body or cloud too large.",
+        415: "Unsupported media type or cloud format.",
+        422: "Invalid request (a field out of range, a degenerate cloud); the problem names the field.",
+        503: "Broker unreachable or no worker answering; retry after `Retry-After` seconds.",
+    }
+    out = {}
+    for s in statuses:
+        entry = {"model": ProblemDetail, "description": desc[s]}
+        if s == 503:
+            entry["headers"] = {"Retry-After": {"description": "Seconds to wait.", "schema": {"type": "string"}}}
+        out[s] = entry
+    return out
+
+
+router = APIRouter()
+
+
+def _iso(ts: float | None) -> str | None:
+    return None if ts is None else datetime.fromtimestamp(ts, tz=timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+def _binary(media: str, description: str) -> dict:
+    return {"description": description, "content": {media: {"schema": {"type": "string", "format": "binary"}}}}
+
+
+# --------------------------------------------------------------------------- health
+
+
+@router.get("/healthz", operation_id="healthz", response_model=S.Health, tags=["health"], summary="The process is up")
+def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", operation_id="readyz", response_model=S.Ready, tags=["health"], responses=_problems(503),
+            summary="Broker reachable and at least one worker answering")
+def readyz(svc: Svc) -> dict:
+    try:
+        svc.redis.ping()
+    except (redis.RedisError, OSError) as exc:
+        raise Problem(503, f"the broker is unreachable: {exc}", code="broker_unavailable",
+                      headers={"Retry-After": "5"}) from None
+    if not svc.store.writable():
+        raise Problem(503, "the artifact store is not writable", code="store_unavailable",
+                      headers={"Retry-After": "5"})
+    try:
+        replies = svc.celery.control.ping(timeout=svc.settings.readiness_timeout, limit=1) or []
+    except Exception as exc:  # kombu errors of every sort: not ready
+        raise Problem(503, f"could not ping the workers: {exc}", code="broker_unavailable",
+                      headers={"Retry-After": "5"}) from None
+    workers = sorted(name for reply in replies for name in reply)
+    if not workers:
+        raise Problem(503, "no worker answered", code="no_worker", headers={"Retry-After": "5"})
+    return {"status": "ready", "broker": svc.broker_label, "workers": workers}
+
+
+# --------------------------------------------------------------------------- clouds
+
+
+def _filename_from_disposition(value: str | None) -> str | None:
+    if not value:
+        return None
+    msg = email.message.Message()
+    msg["content-disposition"] = value
+    return msg.get_filename()
+
+
+def _media_type(value: str | None) -> str:
+    return (value or "").split(";", 1)[0].strip().lower()
+
+
+def _cloud_view(cloud_id: str, meta: dict) -> dict:
+    return {
+        "id": cloud_id,
+        "points": int(meta["points"]),
+        "bbox": meta["bbox"],
+        "format": meta.get("format", "unknown"),
+        "filename": meta.get("filename"),
+        "properties": list(meta.get("properties", [])),
+        "created_at": _iso(meta.get("created_at", 0.0)),
+        "links": {"self": f"/v1/clouds/{cloud_id}"},
+    }
+
+
+def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | None) -> dict:
+    """Parse, validate and store a cloud; returns its description.  (Runs in a thread.)"""
+    from volseg.io import cloud_id, read_cloud
+
+    cloud = read_cloud(data, fmt, filename=filename, max_points=svc.settings.max_points)
+    try:
+        from volseg.validate import validate_points
+    except ImportError:  # pragma: no cover - the core always has it
+        validate_points = None
+    if validate_points is not None:
+        validate_points(cloud.points)
+    cid = cloud_id(cloud.points)
+    if not svc.store.exists("clouds", cid):
+        arrays = {"points": np.ascontiguousarray(cloud.points, dtype=np.float64)}
+        props = cloud.properties
+        names: list[str] = []
+        if props is not None and props.dtype.names:
+            keep = [n for n in props.dtype.names if not props.dtype[n].hasobject]
+            if keep:
+                props = np.ascontiguousarray(props[keep])
+                arrays["properties"] = props
+                names = list(keep)
+        pts = cloud.points
+        meta = {
+            "points": int(pts.shape[0]),
+            "bbox": {"min": [float(v) for v in pts.min(axis=0)], "max": [float(v) for v in pts.max(axis=0)]},
+            "format": cloud.format,
+            "filename": _safe_name(filename) if filename else None,
+            "properties": names,
+            "created_at": time.time(),
+        }
+        svc.store.put("clouds", cid, arrays, meta)
+    return _cloud_view(cid, svc.store.meta("clouds", cid))
+
+
+def _safe_name(name: str) -> str:
+    base = re.split(r"[\\/]", name)[-1]
+    return re.sub(r"[^A-Za-z0-9._-]", "_", base)[:100] or "cloud"
+
+
+async def _read_limited(request: Request, limit: int) -> bytes:
+    """The raw body; the body-limit middleware already refuses anything over max_upload_bytes."""
+    body = await request.body()
+    if len(body) > limit:
+        raise Problem(413, f"the body has {len(body)} bytes, more than the limit of {limit}", code="too_large")
+    return body
+
+
+async def _upload_from_request(request: Request, format: str | None, filename: str | None,
+                               field: str) -> tuple[bytes, str | None, str | None]:
+    """(data, format hint, filename) from a multipart field or the raw body."""
+    media = _media_type(request.headers.get("content-type"))
+    if media == "multipart/form-data":
+        raise AssertionError("multipart handled by the caller")  # pragma: no cover
+    name = filename or _filename_from_disposition(request.headers.get("content-disposition"))
+    fmt = format
+    if fmt is None and media not in _NEUTRAL_CONTENT_TYPES:
+        if media not in _CONTENT_TYPE_FORMATS:
+            raise Problem(415, f"unsupported media type {media!r} for a cloud; send the file as multipart field "
+                          f"'{field}', or as the raw body with a filename or ?format=", code="unsupported_media_type")
+        if not name or "." not in name:
+            fmt = _CONTENT_TYPE_FORMATS[media]
+    data = await _read_limited(request, request.app.state.services.settings.max_upload_bytes)
+    return data, fmt, name
+
+
+async def _form(request: Request):
+    try:
+        return await request.form(max_files=4, max_fields=16,
+                                  max_part_size=request.app.state.services.settings.max_spec_bytes)
+    except Problem:
+        raise
+    except Exception as exc:  # python-multipart / starlette parse errors
+        if getattr(exc, "status_code", None) == 413:
+            raise
+        raise Problem(400, f"malformed multipart body: {exc}", code="bad_multipart") from None
+
+
+async def _form_file(form, field: str) -> tuple[bytes, str | None]:
+    part = form.get(field)
+    if part is None:
+        raise Problem(422, f"{field}: the multipart field '{field}' (the cloud file) is missing",
+                      code="validation_error",
+                      errors=[{"field": field, "location": "form", "message": "field required", "type": "missing"}])
+    if isinstance(part, UploadFile):
+        return await part.read(), part.filename
+    return part.encode("utf-8"), None
+
+
+_UPLOAD_BODY = {
+    "description": "The cloud: multipart field `file`, or the raw file as the body (its Content-Type, and a "
+    "filename via `?filename=`/`Content-Disposition` or a `?format=` hint). Formats: PLY (ASCII or binary), "
+    "XYZ/TXT/CSV columns, OFF, NPY (N×3).",
+    "required": True,
+    "content": {
+        "multipart/form-data": {
+            "schema": {"type": "object", "required": ["file"],
+                       "properties": {"file": {"type": "string", "format": "binary"}}},
+        },
+        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        "application/x-ply": {"schema": {"type": "string", "format": "binary"}},
+        "text/plain": {"schema": {"type": "string"},
+                       "example": "0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 1 0\n1 0 1\n0 1 1\n1 1 1\n0.5 0.5 0\n0.5 0 0.5\n"
+                       "0 0.5 0.5\n0.5 0.5 1\n"},
+        "text/csv": {"schema": {"type": "string"}},
+    },
+}
+
+FormatHint = Annotated[str | None, Query(
+    pattern=r"^[A-Za-z0-9]{1,10}$",
+    description="Format of the cloud: ply, xyz, txt, csv, off or npy (default: from the filename, else the content). "
+    "Another value is a 415.")]
+FilenameHint = Annotated[str | None, Query(max_length=255, description="Filename of a raw-body upload (its suffix "
+                                           "names the format; kept for the labelled PLY's name).")]
+
+
+@router.post(
+    "/v1/clouds", status_code=201, operation_id="upload_cloud", response_model=S.Cloud, tags=["clouds"], summary="Upload a point cloud",
+    responses={201: {"headers": {"Location": {"description": "URL of the cloud.", "schema": {"type": "string"}}}},
+               **_problems(400, 413, 415, 422, 503)},
+    openapi_extra={"requestBody": _UPLOAD_BODY},
+)
+async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, filename: FilenameHint = None):
+    if _media_type(request.headers.get("content-type")) == "multipart/form-data":
+        form = await _form(request)
+        try:
+            data, name = await _form_file(form, "file")
+        finally:
+            await form.close()
+        name = filename or name
+        fmt = format
+    else:
+        data, fmt, name = await _upload_from_request(request, format, filename, "file")
+    view = await run_in_threadpool(ingest_cloud, svc, data, fmt, name)
+    return JSONResponse(view, status_code=201, headers={"Location": view["links"]["self"]})
+
+
+@router.get("/v1/clouds/{cloud_id}", operation_id="get_cloud", response_model=S.Cloud, tags=["clouds"], summary="Describe a cloud",
+            responses=_problems(404, 422))
+def get_cloud(cloud_id: CloudId, svc: Svc) -> dict:
+    try:
+        return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
+    except ArtifactNotFound:
+        raise Problem(404, f"no cloud {cloud_id}", code="not_found") from None
+
+
+# --------------------------------------------------------------------------- jobs
+
+
+def _job_view(rec: JobRecord) -> dict:
+    stages = {}
+    for s in STAGES:
+        st = rec.stages[s]
+        stages[s] = {"status": st.status, "cached": st.cached, "seconds": st.seconds,
+                     "progress": round(min(max(st.progress, 0.0), 1.0), 6), "message": st.message}
+    base = f"/v1/jobs/{rec.id}"
+    links = {"self": base, "cloud": f"/v1/clouds/{rec.cloud_id}"}
+    if rec.stages["eigensolve"].status == "succeeded":
+        links["eigenvalues"] = f"{base}/eigenvalues"
+        links["eigenfunctions"] = f"{base}/eigenfunctions/{{mode}}"
+    if rec.status == "succeeded":
+        links["labels"] = f"{base}/labels"
+        links["labels_ply"] = f"{base}/labels.ply"
+    return {
+        "id": rec.id,
+        "status": rec.status,
+        "progress": round(rec.progress, 6) if rec.status != "succeeded" else 1.0,
+        "cloud_id": rec.cloud_id,
+        "spec": rec.spec,
+        "created_at": _iso(rec.created_at),
+        "started_at": _iso(rec.started_at),
+        "finished_at": _iso(rec.finished_at),
+        "stages": stages,
+        "error": rec.error,
+        "links": links,
+    }
+
+
+def _job_or_404(svc: Services, job_id: str) -> JobRecord:
+    rec = svc.jobs.get(job_id)
+    if rec is None:
+        raise Problem(404, f"no job {job_id}", code="not_found")
+    return rec
+
+
+def enqueue(svc: Services, cloud_id: str, spec: Spec, filename: str | None = None) -> JobRecord:
+    """Create the job record and send its chain of stage tasks.  (Runs in a thread.)"""
+    if not svc.store.exists("clouds", cloud_id):
+        raise Problem(404, f"cloud_id: no cloud {cloud_id}; upload it first (POST /v1/clouds)", code="not_found")
+    gk = grid_key(cloud_id, spec.density, spec.grid)
+    ek = eigen_key(gk, spec.eigen)
+    sk = segmentation_key(ek, spec.segmentation)
+    job_id = new_job_id()
+    svc.jobs.create(job_id, cloud_id, spec.canonical_json(), {"grid": gk, "eigen": ek, "segmentation": sk},
+                    filename)
+    dump = spec.model_dump(mode="json")
+    sigs = [
+        svc.celery.signature("volseg.density", args=(job_id, cloud_id, gk, dump["density"], dump["grid"]),
+                             immutable=True, queue="density"),
+        svc.celery.signature("volseg.eigensolve", args=(job_id, gk, ek, dump["eigen"]),
+                             immutable=True, queue="eigensolve"),
+        svc.celery.signature("volseg.segmentation", args=(job_id, gk, ek, sk, dump["segmentation"]),
+                             immutable=True, queue="segmentation"),
+    ]
+    try:
+        result = chain(*sigs).apply_async()
+    except Exception:
+        svc.jobs.delete(job_id)
+        raise
+    ids = []
+    node = result
+    while node is not None:
+        ids.append(node.id)
+        node = node.parent
+    svc.jobs.set_tasks(job_id, list(reversed(ids)))
+    rec = svc.jobs.get(job_id)
+    assert rec is not None
+    return rec
+
+
+def _parse_spec_text(text: str | bytes | None, limit: int) -> Spec:
+    if text is None or (isinstance(text, (str, bytes)) and not text.strip()):
+        return Spec()
+    if len(text) > limit:
+        raise Problem(413, f"spec: more than {limit} bytes", code="too_large")
+    try:
+        payload = json.loads(text)
+    except ValueError as exc:
+        raise Problem(422, f"spec: not valid JSON ({exc})", code="validation_error",
+                      errors=[{"field": "spec", "location": "form", "message": f"invalid JSON: {exc}",
+                               "type": "json_invalid"}]) from None
+    try:
+        return Spec.model_validate(payload)
+    except ValidationError as exc:
+        raise spec_validation_error(exc, ("spec",), "form") from None
+
+
+_JOB_BODY = {
+    "description": "JSON `{cloud_id, spec}`; or multipart with a `cloud` file and a `spec` field (JSON text) "
+    "to upload and submit in one request.",
+    "required": True,
+    "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/JobSubmit"}},
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": ["cloud"],
+                "properties": {
+                    "cloud": {"type": "string", "format": "binary", "description": "The cloud file."},
+                    "spec": {"type": "string", "description": "The spec as JSON text (default: all defaults).",
+                             "example": '{"grid": {"resolution": 24}, "segmentation": {"regions": 2}}'},
+                },
+            }
+        },
+    },
+}
+
+
+@router.post(
+    "/v1/jobs", status_code=202, operation_id="submit_job", response_model=S.Job, tags=["jobs"], summary="Submit a segmentation job",
+    responses={202: {"headers": {"Location": {"description": "URL of the job.", "schema": {"type": "string"}}}},
+               **_problems(400, 404, 413, 415, 422, 503)},
+    openapi_extra={"requestBody": _JOB_BODY},
+)
+async def submit_job(request: Request, svc: Svc):
+    media = _media_type(request.headers.get("content-type"))
+    filename = None
+    if media == "multipart/form-data":
+        form = await _form(request)
+        try:
+            data, filename = await _form_file(form, "cloud")
+            spec_field = form.get("spec")
+            if isinstance(spec_field, UploadFile):
+                spec_field = await spec_field.read()
+        finally:
+            await form.close()
+        spec = _parse_spec_text(spec_field, svc.settings.max_spec_bytes)
+        cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename)
+        cloud_id = cloud["id"]
+    elif media == "application/json" or media.endswith("+json") or media == "":
+        body = await _read_limited(request, svc.settings.max_spec_bytes)
+        try:
+            payload = json.loads(body)
+        except ValueError as exc:
+            raise Problem(422, f"(body): not valid JSON ({exc})", code="validation_error",
+                          errors=[{"field": "(body)", "location": "body", "message": f"invalid JSON: {exc}",
+                                   "type": "json_invalid"}]) from None
+        try:
+            sub = S.JobSubmit.model_validate(payload)
+        except ValidationError as exc:
+            raise spec_validation_error(exc, (), "body") from None
+        spec, cloud_id = sub.spec, sub.cloud_id
+    else:
+        raise Problem(415, f"unsupported media type {media!r}: send application/json or multipart/form-data",
+                      code="unsupported_media_type")
+    rec = await run_in_threadpool(enqueue, svc, cloud_id, spec, filename)
+    view = _job_view(rec)
+    return JSONResponse(view, status_code=202, headers={"Location": view["links"]["self"]})
+
+
+@router.get("/v1/jobs/{job_id}", operation_id="get_job", response_model=S.Job, tags=["jobs"], summary="Status, progress and stages of a job",
+            responses=_problems(404, 422, 503))
+def get_job(job_id: JobId, svc: Svc) -> dict:
+    return _job_view(_job_or_404(svc, job_id))
+
+
+@router.delete(
+    "/v1/jobs/{job_id}", tags=["jobs"], operation_id="delete_job",
+    summary="Cancel a queued or running job, or remove a finished one",
+    responses={200: {"model": S.Job, "description": "The job was queued or running and is now cancelled."},
+               204: {"description": "The finished job was removed (its cached artifacts stay)."},
+               **_problems(404, 422, 503)},
+    status_code=200,
+)
+def delete_job(job_id: JobId, svc: Svc):
+    rec = _job_or_404(svc, job_id)
+    if rec.status in ("queued", "running"):
+        if svc.jobs.cancel(job_id):
+            for s in STAGES:
+                if rec.stages[s].status in ("pending", "running", "waiting"):
+                    svc.jobs.stage(job_id, s, status="cancelled", message="cancelled")
+            if rec.tasks:
+                try:
+                    svc.celery.control.revoke(rec.tasks)
+                except Exception:  # the workers also check the record before every stage
+                    pass
+            rec = _job_or_404(svc, job_id)
+            return JSONResponse(_job_view(rec), status_code=200)
+        rec = _job_or_404(svc, job_id)  # finished meanwhile: fall through and remove it
+    svc.jobs.delete(job_id)
+    return Response(status_code=204)
+
+
+# --------------------------------------------------------------------------- results
+
+
+def _load(svc: Services, kind: str, key: str, names: list[str] | None = None):
+    try:
+        return svc.store.get(kind, key, names)
+    except (ArtifactNotFound, CorruptArtifact) as exc:
+        if isinstance(exc, CorruptArtifact):
+            svc.store.quarantine(kind, key)
+        raise Problem(409, f"the {kind} result is no longer available ({exc}); submit the job again",
+                      code="result_gone") from None
+
+
+def _require(rec: JobRecord, what: str, stage: str | None = None) -> None:
+    """409 unless the job (or, with ``stage``, that stage) has succeeded."""
+    done = rec.status == "succeeded" if stage is None else rec.stages[stage].status == "succeeded"
+    if done:
+        return
+    if rec.status in ("failed", "cancelled"):
+        reason = f": {rec.error['detail']}" if rec.error else ""
+        raise Problem(409, f"job {rec.id} {rec.status}{reason}; it has no {what}", code=f"job_{rec.status}")
+    raise Problem(409, f"job {rec.id} is {rec.status}; its {what} are not ready yet", code="not_ready",
+                  headers={"Retry-After": "2"})
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+@router.get(
+    "/v1/jobs/{job_id}/labels", operation_id="get_labels", tags=["results"], summary="Region of every point",
+    response_model=S.Labels,
+    responses={200: {"content": {NPY: {"schema": {"type": "string", "format": "binary"}},
+                                 CSV: {"schema": {"type": "string"}}},
+                     "description": "`{\"labels\": [...]}` in input order (JSON); `?format=npy` an int32 NPY "
+                     "array; `?format=csv` rows `index,label`."},
+               **_problems(404, 409, 422, 503)},
+)
+def get_labels(job_id: JobId, svc: Svc, format: Literal["json", "npy", "csv"] = "json"):
+    from volseg.output import labels_bytes
+
+    rec = _job_or_404(svc, job_id)
+    _require(rec, "labels")
+    labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
+    if format == "json":
+        return Response(labels_bytes(labels, "json"), media_type="application/json")
+    media = NPY if format == "npy" else CSV
+    return Response(labels_bytes(labels, format), media_type=media,
+                    headers={"Content-Disposition": f'attachment; filename="labels-{job_id}.{format}"'})
+
+
+def _download_stem(svc: Services, rec: JobRecord) -> str:
+    name = rec.filename
+    if not name:
+        try:
+            name = svc.store.meta("clouds", rec.cloud_id).get("filename")
+        except Exception:
+            name = None
+    stem = _safe_name(name).rsplit(".", 1)[0] if name else "cloud"
+    return stem or "cloud"
+
+
+@router.get(
+    "/v1/jobs/{job_id}/labels.ply", operation_id="get_labels_ply", tags=["results"], summary="The labelled PLY, for download",
+    response_class=Response,
+    responses={200: {**_binary(PLY, "Binary little-endian PLY: the input's vertex properties plus `label` and "
+                                    "`red green blue`."),
+                     "headers": {"Content-Disposition": {"description": "`attachment; filename=\"….ply\"`",
+                                                         "schema": {"type": "string"}}}},
+               **_problems(404, 409, 422, 503)},
+)
+def get_labels_ply(job_id: JobId, svc: Svc, encoding: Literal["binary", "ascii"] = "binary"):
+    from volseg.output import labelled_ply_bytes
+
+    rec = _job_or_404(svc, job_id)
+    _require(rec, "labels")
+    labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
+    cloud = _load(svc, "clouds", rec.cloud_id)
+    data = labelled_ply_bytes(cloud.arrays["points"], labels, cloud.arrays.get("properties"),
+                              binary=encoding == "binary")
+    filename = f"{_download_stem(svc, rec)}-{rec.spec['segmentation']['regions']}-regions.ply"
+    return Response(data, media_type=PLY, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+def _finite_or_none(values) -> list[float | None]:
+    return [None if not math.isfinite(float(v)) else float(v) for v in values]
+
+
+@router.get("/v1/jobs/{job_id}/eigenvalues", operation_id="get_eigenvalues", response_model=S.Eigenvalues, tags=["results"],
+            summary="Eigenvalues of the volumetric Laplace–Beltrami operator", responses=_problems(404, 409, 422, 503))
+def get_eigenvalues(job_id: JobId, svc: Svc) -> dict:
+    rec = _job_or_404(svc, job_id)
+    _require(rec, "eigenvalues", "eigensolve")
+    art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "tangential_fraction"])
+    return {
+        "eigenvalues": _finite_or_none(art.arrays["eigenvalues"]),
+        "tangential_fraction": _finite_or_none(art.arrays["tangential_fraction"]),
+        "grid": art.meta["grid"],
+    }
+
+
+Mode = Annotated[int, Path(ge=0, le=63, description="Eigenfunction index: 0 is the constant mode, 1 the first "
+                           "non-constant one (= `spec.segmentation.modes` numbering).")]
+
+
+def _mode_or_404(art, mode: int) -> None:
+    k = int(art.arrays["eigenvalues"].shape[0])
+    if mode >= k:
+        raise Problem(404, f"mode {mode} does not exist: eigen.k = {k} gives modes 0..{k - 1}", code="not_found")
+
+
+def _grid_headers(grid: dict, mode: int, eigenvalue: float) -> dict:
+    return {
+        "X-Grid-Origin": ",".join(repr(float(v)) for v in grid["origin"]),
+        "X-Grid-Spacing": repr(float(grid["spacing"])),
+        "X-Grid-Shape": ",".join(str(int(v)) for v in grid["shape"]),
+        "X-Eigenvalue": repr(float(eigenvalue)),
+    }
+
+
+_GRID_HEADERS = {
+    "X-Grid-Origin": {"description": "Grid origin `x,y,z` (node (0,0,0)).", "schema": {"type": "string"}},
+    "X-Grid-Spacing": {"description": "Grid spacing h: node (i,j,k) is at origin + h·(i,j,k).",
+                       "schema": {"type": "string"}},
+    "X-Grid-Shape": {"description": "Grid shape `nx,ny,nz` (= the array's shape).", "schema": {"type": "string"}},
+}
+
+
+@router.get(
+    "/v1/jobs/{job_id}/eigenfunctions/{mode}", operation_id="get_eigenfunction", tags=["results"], summary="An eigenfunction on the grid (a volume)",
+    response_class=Response,
+    responses={200: {"description": "float64 volume indexed [i, j, k], NaN outside Ω: NPY (default) or NRRD "
+                                    "(`?format=nrrd`, origin and spacing in its header).",
+                     "content": {NPY: {"schema": {"type": "string", "format": "binary"}},
+                                 NRRD: {"schema": {"type": "string", "format": "binary"}}},
+                     "headers": _GRID_HEADERS},
+               **_problems(404, 409, 422, 503)},
+)
+def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, format: Literal["npy", "nrrd"] = "npy"):
+    from volseg.output import volume_nrrd_bytes
+
+    rec = _job_or_404(svc, job_id)
+    _require(rec, "eigenfunctions", "eigensolve")
+    art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "omega_index", "node_values"])
+    _mode_or_404(art, mode)
+    grid = art.meta["grid"]
+    shape = tuple(int(v) for v in grid["shape"])
+    vol = np.full(int(np.prod(shape)), np.nan, dtype=np.float64)
+    vol[art.arrays["omega_index"]] = art.arrays["node_values"][:, mode]
+    vol = vol.reshape(shape)
+    headers = _grid_headers(grid, mode, art.arrays["eigenvalues"][mode])
+    if format == "nrrd":
+        data, media = volume_nrrd_bytes(vol, grid["origin"], grid["spacing"]), NRRD
+    else:
+        data, media = _npy_bytes(vol), NPY
+    headers["Content-Disposition"] = f'attachment; filename="eigenfunction-{mode}.{format}"'
+    return Response(data, media_type=media, headers=headers)
+
+
+@router.get(
+    "/v1/jobs/{job_id}/eigenfunctions/{mode}/points", operation_id="get_eigenfunction_points", response_model=S.PointValues, tags=["results"],
+    summary="An eigenfunction at the input points",
+    responses={200: {"content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
+                     "description": "JSON, or a float64 NPY array with `?format=npy`."},
+               **_problems(404, 409, 422, 503)},
+)
+def get_eigenfunction_points(job_id: JobId, mode: Mode, svc: Svc, format: Literal["json", "npy"] = "json"):
+    rec = _job_or_404(svc, job_id)
+    _require(rec, "eigenfunctions", "eigensolve")
+    art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "point_values"])
+    _mode_or_404(art, mode)
+    values = art.arrays["point_values"][:, mode]
+    if format == "npy":
+        return Response(_npy_bytes(values), media_type=NPY)
+    body = {"mode": mode, "eigenvalue": float(art.arrays["eigenvalues"][mode]), "values": _finite_or_none(values)}
+    return JSONResponse(body)

@@ -1,0 +1,166 @@
+"""Request and response bodies of the API (pydantic models → the OpenAPI schema)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from volseg.params import Spec
+
+HEX64 = r"^[0-9a-f]{64}$"
+JOB_ID = r"^[A-Za-z0-9_-]{16,64}$"
+EXAMPLE_CLOUD_ID = "3f1d0c5f2b8e4a7d9c6b5a4f3e2d1c0b9a8f7e6d5c4b3a291807f6e5d4c3b2a1"
+EXAMPLE_JOB_ID = "Xq3v9G2mN8sLw4Zr7TbY1cKd"
+
+
+class BoundingBox(BaseModel):
+    min: list[float] = Field(min_length=3, max_length=3, examples=[[-2.0, -1.0, -1.0]])
+    max: list[float] = Field(min_length=3, max_length=3, examples=[[2.0, 1.0, 1.0]])
+
+
+class Cloud(BaseModel):
+    """An uploaded point cloud."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": EXAMPLE_CLOUD_ID,
+                    "points": 2000,
+                    "bbox": {"min": [-2.0, -1.0, -1.0], "max": [2.0, 1.0, 1.0]},
+                    "format": "ply",
+                    "filename": "dumbbell.ply",
+                    "properties": ["x", "y", "z"],
+                    "created_at": "2025-01-01T12:00:00Z",
+                    "links": {"self": f"/v1/clouds/{EXAMPLE_CLOUD_ID}"},
+                }
+            ]
+        }
+    )
+
+    id: str = Field(pattern=HEX64, description="SHA-256 of the parsed points (little-endian float64, input order): "
+                    "the same cloud in another format has the same id.")
+    points: int = Field(ge=1, description="Number of points.")
+    bbox: BoundingBox = Field(description="Axis-aligned bounding box.")
+    format: str = Field(description="Format the cloud was first read from.")
+    filename: str | None = Field(None, description="Name of the first upload, if it had one.")
+    properties: list[str] = Field(default_factory=list, description="Per-point properties kept (PLY vertex properties).")
+    created_at: datetime
+    links: dict[str, str]
+
+
+class JobSubmit(BaseModel):
+    """A job: a cloud already uploaded and the spec to run on it."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "cloud_id": EXAMPLE_CLOUD_ID,
+                    "spec": {"grid": {"spacing_factor": 1.5}, "segmentation": {"regions": 2, "modes": [1]}},
+                }
+            ]
+        },
+    )
+
+    cloud_id: str = Field(pattern=HEX64, description="Id returned by `POST /v1/clouds`.")
+    spec: Spec = Field(default_factory=Spec, description="Parameters of the three stages; every field has a default.")
+
+
+StageStatus = Literal["pending", "running", "waiting", "succeeded", "failed", "cancelled"]
+JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+class Stage(BaseModel):
+    status: StageStatus = Field(description="`waiting` = another job is computing the same artifact.")
+    cached: bool | None = Field(None, description="True when the stage's result was reused (from an earlier or a "
+                                "concurrent job), false when this job computed it, null before it ran.")
+    seconds: float | None = Field(None, ge=0, description="Wall-clock seconds the stage took in this job.")
+    progress: float = Field(0.0, ge=0, le=1)
+    message: str | None = None
+
+
+class Stages(BaseModel):
+    density: Stage
+    eigensolve: Stage
+    segmentation: Stage
+
+
+class JobError(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    code: str = Field(description="e.g. `degenerate_input`, `limit_exceeded`, `time_limit`, `internal_error`.")
+    detail: str
+    stage: str | None = None
+    where: str | None = None
+
+
+class Job(BaseModel):
+    """A segmentation job and where it is."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": EXAMPLE_JOB_ID,
+                    "status": "running",
+                    "progress": 0.42,
+                    "cloud_id": EXAMPLE_CLOUD_ID,
+                    "spec": Spec().model_dump(mode="json"),
+                    "created_at": "2025-01-01T12:00:00Z",
+                    "started_at": "2025-01-01T12:00:01Z",
+                    "finished_at": None,
+                    "stages": {
+                        "density": {"status": "succeeded", "cached": True, "seconds": 0.01, "progress": 1.0},
+                        "eigensolve": {"status": "running", "cached": False, "seconds": None, "progress": 0.5,
+                                       "message": "eigensolve"},
+                        "segmentation": {"status": "pending", "cached": None, "seconds": None, "progress": 0.0},
+                    },
+                    "error": None,
+                    "links": {"self": f"/v1/jobs/{EXAMPLE_JOB_ID}", "cloud": f"/v1/clouds/{EXAMPLE_CLOUD_ID}"},
+                }
+            ]
+        }
+    )
+
+    id: str = Field(pattern=JOB_ID)
+    status: JobStatus
+    progress: float = Field(ge=0, le=1, description="Whole job, 0–1; it never goes back.")
+    cloud_id: str = Field(pattern=HEX64)
+    spec: Spec
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    stages: Stages
+    error: JobError | None = Field(None, description="Why the job failed.")
+    links: dict[str, str] = Field(description="`self`, `cloud`, and the result URLs once they exist.")
+
+
+class Labels(BaseModel):
+    labels: list[int] = Field(description="Region of every input point, in input order; 0 is the largest region.")
+
+
+class Eigenvalues(BaseModel):
+    eigenvalues: list[float] = Field(description="λ0 ≤ λ1 ≤ …; λ0 ≈ 0 is the constant mode (mode 0).")
+    tangential_fraction: list[float | None] = Field(
+        description="Share of each mode's gradient energy that is tangential to the shape (null for λ0).")
+    grid: dict = Field(description="`origin`, `spacing` and `shape` of the grid the eigenfunctions live on.")
+
+
+class PointValues(BaseModel):
+    mode: int = Field(ge=0)
+    eigenvalue: float
+    values: list[float | None] = Field(description="The eigenfunction at every input point, in input order.")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    status: Literal["ready"]
+    broker: Literal["embedded", "redis"] = Field(description="`embedded` (started by `volseg serve`) or `redis` "
+                                                 "(VOLSEG_REDIS_URL).")
+    workers: list[str] = Field(description="Celery workers that answered the ping.")

@@ -1,0 +1,218 @@
+"""End to end over HTTP against a live uvicorn and a real Celery worker."""
+
+from __future__ import annotations
+
+import io
+import re
+import time
+
+import nrrd
+import numpy as np
+import plyfile
+
+from volseg.io import cloud_id
+
+import volseg_test_live as live  # noqa: E402  (loaded by tests/service/conftest.py)
+
+
+def test_health_and_readiness(client, service):
+    assert client.get("/healthz").json() == {"status": "ok"}
+    r = client.get("/readyz")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["status"] == "ready" and body["workers"]
+    assert body["broker"] == ("redis" if service.redis_url else "embedded")
+
+
+def test_upload_describes_the_cloud(client, dumbbell, dumbbell_cloud):
+    data, pts = dumbbell
+    c = dumbbell_cloud
+    assert c["id"] == cloud_id(pts)
+    assert c["points"] == len(pts)
+    assert np.allclose(c["bbox"]["min"], pts.min(axis=0)) and np.allclose(c["bbox"]["max"], pts.max(axis=0))
+    r = client.get(f"/v1/clouds/{c['id']}")
+    assert r.status_code == 200 and r.json() == c
+
+
+def test_same_cloud_in_another_format_has_the_same_id(client, dumbbell, dumbbell_cloud):
+    _, pts = dumbbell
+    text = "\n".join(" ".join(repr(float(v)) for v in row) for row in pts).encode()
+    r = client.post("/v1/clouds?format=xyz", content=text, headers={"Content-Type": "text/plain"})
+    assert r.status_code == 201, r.text
+    assert r.json()["id"] == dumbbell_cloud["id"]
+    assert r.headers["location"] == f"/v1/clouds/{dumbbell_cloud['id']}"
+    # raw body with a filename instead of a format hint
+    r = client.post("/v1/clouds?filename=cloud.xyz", content=text, headers={"Content-Type": "application/octet-stream"})
+    assert r.status_code == 201 and r.json()["id"] == dumbbell_cloud["id"]
+
+
+def test_first_job_segments_the_dumbbell(client, dumbbell, first_job):
+    _, pts = dumbbell
+    job = first_job["job"]
+    assert first_job["response"].headers["location"] == f"/v1/jobs/{job['id']}"
+    assert re.fullmatch(r"[A-Za-z0-9_-]{22,}", job["id"])
+    for stage in ("density", "eigensolve", "segmentation"):
+        st = job["stages"][stage]
+        assert st["status"] == "succeeded" and st["cached"] is False and st["seconds"] > 0, (stage, st)
+    assert job["progress"] == 1.0 and job["error"] is None
+    progress = [j["progress"] for j in first_job["seen"]]
+    assert progress == sorted(progress), "progress went back"
+    assert any(0 < p < 1 for p in progress), "no intermediate progress was visible"
+    r = client.get(f"/v1/jobs/{job['id']}/labels")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/json")
+    labels = np.array(r.json()["labels"])
+    assert labels.shape == (len(pts),)
+    assert set(np.unique(labels)) == {0, 1}
+    agreement = live.matched_agreement(labels, (pts[:, 0] > 0).astype(int))
+    assert agreement >= 0.95, agreement
+
+
+def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):
+    spec = dict(live.SMALL_SPEC, segmentation={"regions": 2, "modes": [1, 2]})
+    t0 = time.perf_counter()
+    r = client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": spec})
+    assert r.status_code == 202, r.text
+    job, _ = live.wait_job(client, r.json()["id"])
+    elapsed = time.perf_counter() - t0
+    assert job["status"] == "succeeded", job
+    assert job["stages"]["density"]["cached"] is True
+    assert job["stages"]["eigensolve"]["cached"] is True
+    assert job["stages"]["segmentation"]["cached"] is False
+    first = first_job["job"]["stages"]
+    assert job["stages"]["eigensolve"]["seconds"] < 0.1 * first["eigensolve"]["seconds"]
+    assert elapsed < 0.5 * first_job["seconds"], (elapsed, first_job["seconds"])
+
+
+def test_identical_job_is_fully_cached(client, dumbbell, dumbbell_cloud, first_job):
+    """The one-shot multipart form (cloud + spec) of the first job: every stage comes from the cache."""
+    import json
+
+    data, _ = dumbbell
+    r = client.post("/v1/jobs", files={"cloud": ("dumbbell.ply", data, "application/octet-stream")},
+                    data={"spec": json.dumps(live.SMALL_SPEC)})
+    assert r.status_code == 202, r.text
+    assert r.json()["cloud_id"] == dumbbell_cloud["id"]
+    job, _ = live.wait_job(client, r.json()["id"])
+    assert job["status"] == "succeeded"
+    assert all(job["stages"][s]["cached"] is True for s in ("density", "eigensolve", "segmentation"))
+    a = client.get(f"/v1/jobs/{job['id']}/labels").json()
+    b = client.get(f"/v1/jobs/{first_job['job']['id']}/labels").json()
+    assert a == b
+
+
+def test_label_formats(client, first_job):
+    jid = first_job["job"]["id"]
+    labels = np.array(client.get(f"/v1/jobs/{jid}/labels").json()["labels"])
+    r = client.get(f"/v1/jobs/{jid}/labels?format=npy")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/x-npy"
+    assert np.array_equal(np.load(io.BytesIO(r.content), allow_pickle=False), labels)
+    r = client.get(f"/v1/jobs/{jid}/labels?format=csv")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    rows = r.text.strip().splitlines()
+    assert rows[0] == "index,label" and len(rows) == len(labels) + 1
+    assert [int(x.split(",")[1]) for x in rows[1:]] == labels.tolist()
+
+
+def test_labelled_ply_download(client, dumbbell, first_job):
+    _, pts = dumbbell
+    jid = first_job["job"]["id"]
+    r = client.get(f"/v1/jobs/{jid}/labels.ply")
+    assert r.status_code == 200
+    cd = r.headers["content-disposition"]
+    assert cd.startswith("attachment;")
+    m = re.search(r'filename="([^"]+)"', cd)
+    assert m and m.group(1).endswith(".ply") and m.group(1).startswith("dumbbell")
+    ply = plyfile.PlyData.read(io.BytesIO(r.content))
+    v = ply["vertex"].data
+    assert len(v) == len(pts)
+    assert {"x", "y", "z", "label", "red", "green", "blue"} <= set(v.dtype.names)
+    assert np.allclose(np.stack([v["x"], v["y"], v["z"]], axis=1), pts)
+    labels = client.get(f"/v1/jobs/{jid}/labels").json()["labels"]
+    assert v["label"].tolist() == labels
+    ascii_ply = client.get(f"/v1/jobs/{jid}/labels.ply?encoding=ascii")
+    assert ascii_ply.content.startswith(b"ply\nformat ascii")
+
+
+def test_eigenvalues(client, first_job):
+    jid = first_job["job"]["id"]
+    r = client.get(f"/v1/jobs/{jid}/eigenvalues")
+    assert r.status_code == 200
+    body = r.json()
+    ev = np.array(body["eigenvalues"])
+    assert len(ev) == live.SMALL_SPEC["eigen"]["k"]
+    assert abs(ev[0]) < 1e-6 and np.all(np.diff(ev) >= -1e-9) and ev[1] > 0
+    assert set(body["grid"]) == {"origin", "spacing", "shape"}
+
+
+def test_eigenfunction_volume_npy_and_nrrd(client, first_job):
+    jid = first_job["job"]["id"]
+    grid = client.get(f"/v1/jobs/{jid}/eigenvalues").json()["grid"]
+    r = client.get(f"/v1/jobs/{jid}/eigenfunctions/1")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/x-npy"
+    vol = np.load(io.BytesIO(r.content), allow_pickle=False)
+    shape = tuple(int(v) for v in r.headers["x-grid-shape"].split(","))
+    origin = [float(v) for v in r.headers["x-grid-origin"].split(",")]
+    spacing = float(r.headers["x-grid-spacing"])
+    assert vol.shape == shape == tuple(grid["shape"])
+    assert np.allclose(origin, grid["origin"]) and np.isclose(spacing, grid["spacing"])
+    inside = np.isfinite(vol)
+    assert 0 < inside.sum() < vol.size  # Ω is a shell: NaN outside
+    assert np.nanstd(vol) > 0
+
+    r = client.get(f"/v1/jobs/{jid}/eigenfunctions/1?format=nrrd")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/x-nrrd"
+    assert r.headers["x-grid-shape"] == ",".join(map(str, shape))
+    import tempfile
+
+    with tempfile.NamedTemporaryFile(suffix=".nrrd") as fh:
+        fh.write(r.content)
+        fh.flush()
+        data, header = nrrd.read(fh.name, index_order="F")
+    assert data.shape == shape
+    assert np.allclose(header["space origin"], origin)
+    assert np.allclose(np.diag(header["space directions"]), spacing)
+    assert np.array_equal(np.isnan(data), ~inside) and np.allclose(data[inside], vol[inside])
+
+
+def test_eigenfunction_at_points(client, dumbbell, first_job):
+    _, pts = dumbbell
+    jid = first_job["job"]["id"]
+    r = client.get(f"/v1/jobs/{jid}/eigenfunctions/1/points")
+    assert r.status_code == 200
+    body = r.json()
+    values = np.array(body["values"], dtype=float)
+    assert body["mode"] == 1 and values.shape == (len(pts),)
+    # the first non-constant mode separates the two balls: its sign follows x
+    agree = np.mean(np.sign(values) == np.sign(pts[:, 0]))
+    assert max(agree, 1 - agree) > 0.9
+    r = client.get(f"/v1/jobs/{jid}/eigenfunctions/1/points?format=npy")
+    assert np.allclose(np.load(io.BytesIO(r.content)), values)
+    r = client.get(f"/v1/jobs/{jid}/eigenfunctions/{live.SMALL_SPEC['eigen']['k']}")
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+
+
+def test_cancel_then_delete(client):
+    """A job on a new cloud, cancelled at once: status cancelled; then DELETE removes it (404 after)."""
+    data, _ = live.dumbbell_ply(1500, seed=7)
+    cid = client.post("/v1/clouds", files={"file": ("other.ply", data)}).json()["id"]
+    r = client.post("/v1/jobs", json={"cloud_id": cid, "spec": live.SMALL_SPEC})
+    jid = r.json()["id"]
+    r = client.delete(f"/v1/jobs/{jid}")
+    assert r.status_code in (200, 204), r.text
+    if r.status_code == 200:
+        assert r.json()["status"] == "cancelled"
+        time.sleep(1.0)
+        job = client.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "cancelled"
+        r = client.get(f"/v1/jobs/{jid}/labels")
+        assert r.status_code == 409 and r.json()["code"] == "job_cancelled"
+        assert client.delete(f"/v1/jobs/{jid}").status_code == 204
+    assert client.get(f"/v1/jobs/{jid}").status_code == 404
+
+
+def test_delete_finished_job_keeps_the_cache(client, dumbbell_cloud, first_job):
+    r = client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": live.SMALL_SPEC})
+    job, _ = live.wait_job(client, r.json()["id"])
+    assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
+    assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
+    assert client.get(f"/v1/jobs/{first_job['job']['id']}/labels").status_code == 200

@@ -1,0 +1,157 @@
+"""Client mistakes get application/problem+json with a fitting 4xx status, never a 500."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import volseg_test_live as live  # noqa: E402  (loaded by tests/service/conftest.py)
+
+MAX_UPLOAD_BYTES, MAX_POINTS = live.SERVICE_LIMITS["VOLSEG_MAX_UPLOAD_BYTES"], live.SERVICE_LIMITS["VOLSEG_MAX_POINTS"]
+
+PROBLEM = "application/problem+json"
+
+
+def problem(r, status: int, code: str | None = None) -> dict:
+    assert r.status_code == status, (r.status_code, r.text)
+    assert r.headers["content-type"] == PROBLEM, r.headers
+    body = r.json()
+    assert body["status"] == status and body["title"] and body["type"].startswith("urn:volseg:problem:")
+    assert body["instance"].startswith("/")
+    if code:
+        assert body["code"] == code, body
+    return body
+
+
+def test_unknown_job_is_404(client):
+    body = problem(client.get("/v1/jobs/AAAAAAAAAAAAAAAAAAAAAAAA"), 404, "not_found")
+    assert "AAAAAAAAAAAAAAAAAAAAAAAA" in body["detail"]
+    problem(client.delete("/v1/jobs/AAAAAAAAAAAAAAAAAAAAAAAA"), 404)
+    problem(client.get("/v1/jobs/AAAAAAAAAAAAAAAAAAAAAAAA/labels"), 404)
+
+
+def test_malformed_job_id_is_422_naming_it(client):
+    problem(client.get("/v1/jobs/../../etc/passwd"), 404)  # normalised by the URL: no such route
+    body = problem(client.get("/v1/jobs/short"), 422)
+    assert body["errors"][0]["field"] == "job_id" and body["errors"][0]["location"] == "path"
+
+
+def test_unknown_cloud_is_404(client):
+    problem(client.get("/v1/clouds/" + "0" * 64), 404, "not_found")
+    problem(client.get("/v1/clouds/not-a-hash"), 422)
+    body = problem(client.post("/v1/jobs", json={"cloud_id": "0" * 64}), 404)
+    assert "cloud_id" in body["detail"]
+
+
+def test_unknown_route_and_method(client):
+    problem(client.get("/v2/nothing"), 404)
+    r = client.put("/v1/jobs")
+    problem(r, 405)
+    assert "POST" in r.headers.get("allow", "")
+
+
+@pytest.mark.parametrize(
+    "spec, field",
+    [
+        ({"segmentation": {"regions": 3}}, "spec.segmentation.regions"),
+        ({"segmentation": {"mu": -1}}, "spec.segmentation.mu"),
+        ({"grid": {"resolution": 2}}, "spec.grid.resolution"),
+        ({"grid": {"colour": "red"}}, "spec.grid.colour"),
+        ({"eigen": {"k": "many"}}, "spec.eigen.k"),
+        ({"segmentation": {"modes": [1, 1]}}, "spec.segmentation.modes"),
+        ({"eigen": {"k": 4}, "segmentation": {"modes": [5]}}, "spec"),
+    ],
+)
+def test_bad_spec_is_422_naming_the_field(client, dumbbell_cloud, spec, field):
+    body = problem(client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": spec}), 422,
+                   "validation_error")
+    fields = [e["field"] for e in body["errors"]]
+    assert any(f == field or f.startswith(field + ".") for f in fields), fields
+    assert body["detail"].startswith(fields[0])
+
+
+def test_bad_spec_in_the_multipart_form_is_422(client, dumbbell):
+    data, _ = dumbbell
+    r = client.post("/v1/jobs", files={"cloud": ("d.ply", data)}, data={"spec": '{"segmentation": {"regions": 5}}'})
+    body = problem(r, 422, "validation_error")
+    assert body["errors"][0]["field"] == "spec.segmentation.regions"
+    body = problem(client.post("/v1/jobs", files={"cloud": ("d.ply", data)}, data={"spec": "{not json"}), 422)
+    assert body["errors"][0]["field"] == "spec"
+    body = problem(client.post("/v1/jobs", files={"other": ("d.ply", data)}), 422)
+    assert body["errors"][0]["field"] == "cloud"
+
+
+def test_bad_job_body(client):
+    problem(client.post("/v1/jobs", content=b"{oops", headers={"Content-Type": "application/json"}), 422)
+    body = problem(client.post("/v1/jobs", json={"spec": {}}), 422)
+    assert body["errors"][0]["field"] == "cloud_id"
+    body = problem(client.post("/v1/jobs", json={"cloud_id": "0" * 64, "extra": 1}), 422)
+    assert body["errors"][0]["field"] == "extra"
+    problem(client.post("/v1/jobs", content=b"cloud_id=1", headers={"Content-Type": "text/plain"}), 415)
+
+
+def test_unsupported_format_is_415(client, dumbbell):
+    data, _ = dumbbell
+    problem(client.post("/v1/clouds?format=las", content=data, headers={"Content-Type": "application/octet-stream"}),
+            415, "unsupported_format")
+    problem(client.post("/v1/clouds", files={"file": ("scan.las", data)}), 415, "unsupported_format")
+    problem(client.post("/v1/clouds", content=b"\x89PNG\r\n\x1a\n" + bytes(100),
+                        headers={"Content-Type": "image/png"}), 415)
+    problem(client.post("/v1/clouds", content=bytes(range(256)) * 4,
+                        headers={"Content-Type": "application/octet-stream"}), 415)
+
+
+def test_too_large_is_413(client, service):
+    big = b"0 0 0\n" * (MAX_UPLOAD_BYTES // 6 + 10)
+    body = problem(client.post("/v1/clouds?format=xyz", content=big, headers={"Content-Type": "text/plain"}), 413)
+    assert str(MAX_UPLOAD_BYTES) in body["detail"]
+
+    def chunks():  # no Content-Length: refused once past the limit
+        for _ in range(MAX_UPLOAD_BYTES // 65536 + 2):
+            yield b"1 2 3\n" * 10923
+
+    problem(client.post("/v1/clouds?format=xyz", content=chunks(), headers={"Content-Type": "text/plain"}), 413)
+    # a header announcing more points than VOLSEG_MAX_POINTS
+    header = f"ply\nformat ascii 1.0\nelement vertex {MAX_POINTS + 1}\nproperty float x\nproperty float y\n" \
+             "property float z\nend_header\n0 0 0\n"
+    problem(client.post("/v1/clouds", files={"file": ("big.ply", header.encode())}), 413, "limit_exceeded")
+
+
+def test_malformed_cloud_is_400_or_422(client, dumbbell):
+    data, _ = dumbbell
+    truncated = data[: len(data) // 2]
+    body = problem(client.post("/v1/clouds", files={"file": ("cut.ply", truncated)}), 400, "parse_error")
+    assert body["detail"]
+    problem(client.post("/v1/clouds", files={"file": ("empty.ply", b"")}), 400)
+    problem(client.post("/v1/clouds?format=xyz", content=b"1 2 3\n4 5\n", headers={"Content-Type": "text/plain"}),
+            400)
+    nan = b"0 0 0\n1 1 1\nnan 0 0\n"
+    problem(client.post("/v1/clouds?format=xyz", content=nan, headers={"Content-Type": "text/plain"}), 422)
+    rng = np.random.default_rng(0)
+    flat = np.c_[rng.random((50, 2)), np.zeros(50)]
+    text = "\n".join(" ".join(map(str, row)) for row in flat).encode()
+    problem(client.post("/v1/clouds?format=xyz", content=text, headers={"Content-Type": "text/plain"}), 422,
+            "degenerate_input")
+    r = client.post("/v1/clouds", headers={"Content-Type": "multipart/form-data; boundary=xyz"},
+                    content=b"--xyz\r\nbroken")
+    problem(r, r.status_code)
+    assert r.status_code in (400, 422)
+
+
+def test_results_of_an_unfinished_job_are_409(client, service):
+    """A job whose record says queued (no worker will see it: it was never sent)."""
+    from service.jobs import JobStore, new_job_id, redis_client
+    from worker.celery_app import broker_url
+    from service.settings import Settings
+
+    s = Settings(redis_url=service.env.get("VOLSEG_REDIS_URL"), embedded_dir=service.env["VOLSEG_EMBEDDED_DIR"],
+                 key_prefix=service.env["VOLSEG_KEY_PREFIX"])
+    jobs = JobStore(redis_client(broker_url(s)), s.key_prefix)
+    jid = new_job_id()
+    jobs.create(jid, "0" * 64, '{"segmentation": {"regions": 2}}', {"grid": "0" * 64, "eigen": "0" * 64,
+                                                                    "segmentation": "0" * 64})
+    try:
+        for path in ("labels", "labels.ply", "eigenvalues", "eigenfunctions/1", "eigenfunctions/1/points"):
+            body = problem(client.get(f"/v1/jobs/{jid}/{path}"), 409, "not_ready")
+    finally:
+        jobs.delete(jid)

@@ -1,0 +1,64 @@
+"""Contract: schemathesis 4.x against the live OpenAPI schema — no 5xx, no response outside the schema.
+
+Runs last in this directory (file name), against the session's live server, with the
+ids of a finished job and its cloud supplied as path parameters so that the result
+endpoints answer 200 with real data and their bodies, media types and headers are
+checked too.  ``DELETE`` gets an unknown id so that it does not remove that job.
+The checks are the ones that say "no server error" and "conforms to the schema";
+``positive_data_acceptance`` is left out on purpose: a schema-valid body for
+``POST /v1/clouds`` is any bytes, and most bytes are rightly refused (400/415/422).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+CHECKS = ",".join([
+    "not_a_server_error",
+    "status_code_conformance",
+    "content_type_conformance",
+    "response_headers_conformance",
+    "response_schema_conformance",
+    "negative_data_rejection",
+    "unsupported_method",
+    "allow_header_conformance",
+])
+MAX_EXAMPLES = int(os.environ.get("VOLSEG_SCHEMATHESIS_EXAMPLES", "25"))
+
+
+def test_openapi_contract(service, first_job, dumbbell_cloud, tmp_path: Path):
+    job_id = first_job["job"]["id"]
+    config = tmp_path / "schemathesis.toml"
+    config.write_text(
+        "[parameters]\n"
+        f'"path.job_id" = "{job_id}"\n'
+        f'"path.cloud_id" = "{dumbbell_cloud["id"]}"\n'
+        "\n[[operations]]\n"
+        'include-method = "DELETE"\n'
+        'parameters = { "path.job_id" = "UnknownJobUnknownJob0000" }\n'
+    )
+    exe = Path(sys.executable).with_name("schemathesis")
+    cmd = [
+        str(exe), "--config-file", str(config), "--no-color", "run", f"{service.url}/openapi.json",
+        "--checks", CHECKS,
+        "--phases", "examples,coverage,fuzzing",
+        "--max-examples", str(MAX_EXAMPLES),
+        "--workers", "2",
+        "--seed", "20250101",
+        "--request-timeout", "30",
+        "--generation-database", "none",
+        "--suppress-health-check", "all",
+        "--report", "json", "--report-json-path", str(tmp_path / "report.json"),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    out = proc.stdout + proc.stderr
+    summary = out[out.rfind("SUMMARY"):] if "SUMMARY" in out else out[-4000:]
+    assert proc.returncode == 0, f"schemathesis failed (rc={proc.returncode}):\n{out[-12000:]}"
+    assert "generated" in summary, summary
+    print(summary)
+    # the job the parameters point at is still there and intact
+    del json

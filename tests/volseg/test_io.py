@@ -1,0 +1,689 @@
+"""Reading point clouds (volseg.io) and checking them (volseg.validate)."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import io
+import logging
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import plyfile
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from volseg.errors import DegenerateInput, InputError, LimitExceeded, ParseError, UnsupportedFormat, VolsegError
+from volseg.io import PointCloud, cloud_id, read_cloud
+from volseg.validate import distinct_points, validate_points
+
+try:
+    from tests.conftest import shared_path
+except ImportError:  # pragma: no cover - depends on how pytest was started
+    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
+    _conftest = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(_conftest)
+    shared_path = _conftest.shared_path
+
+RNG = np.random.default_rng(20190601)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _cloud(n: int = 40) -> np.ndarray:
+    """A random 3-D cloud whose coordinates are exact float32 values."""
+    return RNG.normal(size=(n, 3)).astype(np.float32).astype(np.float64)
+
+
+def _vertex_table(points: np.ndarray) -> np.ndarray:
+    """Vertices with extra properties of several PLY types."""
+    n = points.shape[0]
+    table = np.empty(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("confidence", "f8"),
+                               ("intensity", "u1"), ("ring", "i2"), ("stamp", "u4")])
+    table["x"], table["y"], table["z"] = points.T
+    table["confidence"] = RNG.random(n)
+    table["intensity"] = RNG.integers(0, 256, n)
+    table["ring"] = RNG.integers(-300, 300, n)
+    table["stamp"] = RNG.integers(0, 2**32 - 1, n)
+    return table
+
+
+def _ply_bytes(table: np.ndarray, *, text: bool, byte_order: str = "<", faces: np.ndarray | None = None) -> bytes:
+    elements = [plyfile.PlyElement.describe(table, "vertex")]
+    if faces is not None:
+        face_table = np.empty(len(faces), dtype=[("vertex_indices", "O")])
+        face_table["vertex_indices"] = list(faces)
+        elements.append(plyfile.PlyElement.describe(face_table, "face", len_types={"vertex_indices": "u1"},
+                                                    val_types={"vertex_indices": "i4"}))
+    buffer = io.BytesIO()
+    plyfile.PlyData(elements, text=text, byte_order=byte_order).write(buffer)
+    return buffer.getvalue()
+
+
+def _ascii_ply(n_announced: int, rows: list[str], properties: str = "property float x\nproperty float y\n"
+               "property float z\n") -> bytes:
+    header = f"ply\nformat ascii 1.0\nelement vertex {n_announced}\n{properties}end_header\n"
+    return (header + "".join(r + "\n" for r in rows)).encode()
+
+
+def _binary_header(n_announced: int, fmt: str = "binary_little_endian") -> bytes:
+    return (f"ply\nformat {fmt} 1.0\nelement vertex {n_announced}\nproperty float x\nproperty float y\n"
+            "property float z\nend_header\n").encode()
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _text_rows(points: np.ndarray, sep: str = " ") -> list[str]:
+    return [sep.join(repr(float(v)) for v in row) for row in points]
+
+
+# --------------------------------------------------------------------------- PLY round trips
+
+
+@pytest.mark.parametrize("text,byte_order", [(True, "="), (False, "<"), (False, ">")],
+                         ids=["ascii", "binary_le", "binary_be"])
+def test_ply_round_trip_keeps_points_and_every_property(text, byte_order):
+    points = _cloud(50)
+    table = _vertex_table(points)
+    data = _ply_bytes(table, text=text, byte_order=byte_order)
+    expected_format = {"=": b"ascii", "<": b"binary_little_endian", ">": b"binary_big_endian"}[byte_order]
+    assert expected_format in data[:60]
+
+    cloud = read_cloud(data)
+
+    assert cloud.format == "ply"
+    assert cloud.points.dtype == np.float64 and cloud.points.flags.c_contiguous
+    np.testing.assert_array_equal(cloud.points, points)
+    assert cloud.properties.dtype.names == table.dtype.names
+    for name in table.dtype.names:
+        assert cloud.properties.dtype[name] == table.dtype[name].newbyteorder("=")
+        assert cloud.properties.dtype[name].isnative
+        np.testing.assert_array_equal(cloud.properties[name], table[name])
+
+
+def test_ply_mesh_gives_its_vertices_and_ignores_faces(tmp_path):
+    points = _cloud(12)
+    faces = RNG.integers(0, 12, size=(20, 3))
+    path = tmp_path / "mesh.ply"
+    path.write_bytes(_ply_bytes(_vertex_table(points), text=False, faces=faces))
+
+    cloud = read_cloud(path)
+
+    np.testing.assert_array_equal(cloud.points, points)
+    assert cloud.source == str(path)
+    assert "vertex_indices" not in cloud.properties.dtype.names
+
+
+def test_ply_with_list_element_before_vertex_is_read():
+    """A rare layout: an element with list properties ahead of the vertices."""
+    points = _cloud(15)
+    info = np.empty(2, dtype=[("values", "O")])
+    info["values"] = [np.array([1, 2, 3], dtype="i4"), np.array([7], dtype="i4")]
+    for text in (False, True):
+        buffer = io.BytesIO()
+        plyfile.PlyData([plyfile.PlyElement.describe(info, "info"),
+                         plyfile.PlyElement.describe(_vertex_table(points), "vertex")], text=text).write(buffer)
+        cloud = read_cloud(buffer.getvalue(), "ply")
+        np.testing.assert_array_equal(cloud.points, points)
+
+
+def test_ply_with_crlf_line_ends_and_comments():
+    rows = _text_rows(_cloud(5))
+    data = ("ply\r\nformat ascii 1.0\r\ncomment made on windows\r\nelement vertex 5\r\nproperty float x\r\n"
+            "property float y\r\nproperty float z\r\nend_header\r\n" + "\r\n".join(rows) + "\r\n").encode()
+    cloud = read_cloud(data)
+    assert cloud.points.shape == (5, 3)
+    np.testing.assert_allclose(cloud.points, np.array([[float(v) for v in r.split()] for r in rows]), rtol=1e-7)
+
+
+# --------------------------------------------------------------------------- text, OFF, NPY round trips
+
+
+@pytest.mark.parametrize("sep,suffix", [(" ", "xyz"), ("\t", "txt"), (",", "csv"), (";", "csv"), ("  ", "xyz")])
+def test_text_columns_round_trip(sep, suffix, tmp_path):
+    points = RNG.normal(size=(30, 3))  # full float64: repr() round-trips exactly
+    path = tmp_path / f"cloud.{suffix}"
+    path.write_text("\n".join(_text_rows(points, sep)) + "\n")
+
+    cloud = read_cloud(path)
+
+    assert cloud.format == suffix
+    np.testing.assert_array_equal(cloud.points, points)
+    assert cloud.properties is None
+
+
+def test_csv_header_and_extra_columns_become_named_properties():
+    points = RNG.normal(size=(8, 3))
+    extra = RNG.random((8, 2))
+    lines = ["X,Y,Z,intensity,return number"]
+    lines += [",".join(repr(float(v)) for v in row) for row in np.hstack([points, extra])]
+    cloud = read_cloud("\n".join(lines).encode(), filename="scan.csv")
+
+    np.testing.assert_array_equal(cloud.points, points)
+    assert cloud.properties.dtype.names == ("x", "y", "z", "intensity", "return_number")
+    np.testing.assert_array_equal(cloud.properties["intensity"], extra[:, 0])
+    np.testing.assert_array_equal(cloud.properties["return_number"], extra[:, 1])
+    assert cloud.source == "scan.csv"
+
+
+def test_text_header_is_split_like_the_data():
+    points = RNG.normal(size=(4, 3))
+    cloud = read_cloud(("x y z\n" + "\n".join(_text_rows(points, ";"))).encode(), "txt")
+    np.testing.assert_array_equal(cloud.points, points)
+
+
+def test_text_extra_columns_without_header_are_numbered_and_comments_skipped():
+    table = RNG.normal(size=(6, 5))
+    text = "# exported by a scanner\n" + "\n".join(_text_rows(table)) + "\n\n"
+    cloud = read_cloud(text.encode())  # sniffed as text columns
+    assert cloud.format == "xyz"
+    np.testing.assert_array_equal(cloud.points, table[:, :3])
+    assert cloud.properties.dtype.names == ("x", "y", "z", "col3", "col4")
+    np.testing.assert_array_equal(cloud.properties["col4"], table[:, 4])
+
+
+def _off_text(points: np.ndarray, faces: np.ndarray, counts_line: str | None = None, keyword: str = "OFF",
+              extra_columns: str = "") -> str:
+    counts = counts_line or f"{len(points)} {len(faces)} {3 * len(faces) // 2}"
+    rows = [" ".join(repr(float(v)) for v in p) + extra_columns for p in points]
+    face_rows = [f"3 {a} {b} {c}" for a, b, c in faces]
+    return "\n".join([keyword, counts, *rows, *face_rows]) + "\n"
+
+
+def test_off_with_nonzero_edge_count_round_trips(tmp_path):
+    points = RNG.normal(size=(10, 3))
+    faces = RNG.integers(0, 10, size=(16, 3))
+    path = tmp_path / "m.off"
+    path.write_text(_off_text(points, faces))  # third count is 24, not 0
+
+    cloud = read_cloud(path)
+
+    assert cloud.format == "off"
+    np.testing.assert_array_equal(cloud.points, points)
+
+
+def test_off_variants_coff_comments_and_counts_on_keyword_line():
+    points = RNG.normal(size=(7, 3))
+    faces = RNG.integers(0, 7, size=(4, 3))
+    coff = _off_text(points, faces, keyword="# a comment line\nCOFF", extra_columns=" 255 0 0 255")
+    np.testing.assert_array_equal(read_cloud(coff.encode()).points, points)
+    lines = _off_text(points, faces).splitlines()
+    one_line = "\n".join([f"OFF {lines[1]}", *lines[2:]])  # counts on the keyword line
+    np.testing.assert_array_equal(read_cloud(one_line.encode(), "off").points, points)
+
+
+@pytest.mark.parametrize("dtype", ["<f8", ">f4", "<i4"])
+def test_npy_round_trip(dtype, tmp_path):
+    array = (RNG.normal(size=(20, 3)) * 100).astype(dtype)
+    path = tmp_path / "c.npy"
+    path.write_bytes(_npy_bytes(array))
+    cloud = read_cloud(path)
+    assert cloud.format == "npy"
+    np.testing.assert_array_equal(cloud.points, array.astype(np.float64))
+    assert cloud.properties is None
+
+
+def test_npy_extra_columns_and_structured_arrays():
+    array = RNG.normal(size=(9, 4))
+    cloud = read_cloud(_npy_bytes(array))
+    np.testing.assert_array_equal(cloud.points, array[:, :3])
+    np.testing.assert_array_equal(cloud.properties["col3"], array[:, 3])
+
+    table = _vertex_table(_cloud(9))
+    cloud = read_cloud(_npy_bytes(table))
+    np.testing.assert_array_equal(cloud.properties["stamp"], table["stamp"])
+    np.testing.assert_array_equal(cloud.points, np.stack([table[c] for c in "xyz"], axis=1))
+
+
+def test_same_cloud_in_four_formats_has_one_id():
+    points = _cloud(25)
+    table = _vertex_table(points)
+    sources = {
+        "ply_le": (_ply_bytes(table, text=False), None),
+        "ply_ascii": (_ply_bytes(table, text=True), None),
+        "xyz": ("\n".join(_text_rows(points)).encode(), "xyz"),
+        "npy": (_npy_bytes(points.astype(np.float32)), None),
+    }
+    ids = {name: cloud_id(read_cloud(data, fmt).points) for name, (data, fmt) in sources.items()}
+    assert len(set(ids.values())) == 1
+    assert ids["xyz"] == hashlib.sha256(points.astype("<f8").tobytes()).hexdigest()
+    moved = points.copy()
+    moved[3, 1] += 1e-12
+    assert cloud_id(moved) != ids["xyz"]
+    assert cloud_id(points.astype(">f8")) == ids["xyz"]  # byte order of the array does not matter
+
+
+def test_explicit_format_overrides_suffix_and_sniffing(tmp_path):
+    points = RNG.normal(size=(6, 3))
+    path = tmp_path / "cloud.dat"  # unknown suffix: sniffed
+    path.write_text("\n".join(_text_rows(points, ",")))
+    assert read_cloud(path).format == "xyz"
+    assert read_cloud(path, "csv").format == "csv"
+    assert read_cloud(path.read_bytes(), filename="upload.txt").format == "txt"
+    assert read_cloud(_ply_bytes(_vertex_table(_cloud(4)), text=True), filename="blob").format == "ply"
+    assert isinstance(read_cloud(path), PointCloud)
+
+
+# --------------------------------------------------------------------------- malformed PLY
+
+
+def test_truncated_binary_ply_names_how_many_vertices_fit():
+    data = _ply_bytes(_vertex_table(_cloud(40)), text=False)
+    with pytest.raises(ParseError, match="truncated binary PLY.*40 vertices") as info:
+        read_cloud(data[:-30])
+    row_size = 4 * 3 + 8 + 1 + 2 + 4
+    assert info.value.where == f"vertex {(40 * row_size - 30) // row_size}"
+
+
+def test_ascii_ply_vertex_count_larger_than_data():
+    rows = _text_rows(_cloud(5))
+    with pytest.raises(ParseError, match="truncated PLY.*announces 8 vertices") as info:
+        read_cloud(_ascii_ply(8, rows))
+    assert info.value.where == "header"
+
+
+def test_ascii_ply_vertex_count_smaller_than_data():
+    rows = _text_rows(_cloud(5))
+    with pytest.raises(ParseError, match="more data than its header announces"):
+        read_cloud(_ascii_ply(3, rows))
+
+
+def test_ascii_ply_count_mismatch_with_faces_is_caught():
+    """A wrong vertex count would shift face lines into the vertex block: refuse it."""
+    points = _cloud(6)
+    data = _ply_bytes(_vertex_table(points), text=True, faces=np.array([[0, 1, 2], [3, 4, 5]]))
+    bad = data.replace(b"element vertex 6", b"element vertex 7")
+    with pytest.raises(ParseError, match="truncated PLY"):
+        read_cloud(bad)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
+def test_ply_header_only(fmt):
+    header = _binary_header(8, fmt)
+    with pytest.raises(ParseError, match="truncated"):
+        read_cloud(header)
+
+
+def test_ply_header_without_end_header():
+    with pytest.raises(ParseError, match="end_header") as info:
+        read_cloud(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n" + b"0 0 0\n" * 3)
+    assert info.value.where == "header"
+
+
+def test_ascii_ply_malformed_value_names_vertex_and_line():
+    rows = _text_rows(_cloud(6))
+    rows[4] = "0.5 abc 0.25"
+    with pytest.raises(ParseError, match=r"vertex 4: cannot read 'abc'") as info:
+        read_cloud(_ascii_ply(6, rows))
+    assert info.value.where == "line 12"  # 7 header lines + row 4 (0-based)
+    rows[4] = "0.5 0.25"
+    with pytest.raises(ParseError, match="vertex 4: expected 3 values"):
+        read_cloud(_ascii_ply(6, rows))
+
+
+def test_unknown_ply_property_type():
+    data = _ascii_ply(1, ["0 0 0"], properties="property float x\nproperty float128 y\nproperty float z\n")
+    with pytest.raises(ParseError, match="unknown PLY property type 'float128'") as info:
+        read_cloud(data)
+    assert info.value.where == "header line 5"
+
+
+def test_ply_without_vertex_coordinates():
+    data = _ascii_ply(1, ["0 0"], properties="property float x\nproperty float y\n")
+    with pytest.raises(ParseError, match="no z property"):
+        read_cloud(data)
+    no_vertex = b"ply\nformat ascii 1.0\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
+    with pytest.raises(ParseError, match="no 'vertex' element"):
+        read_cloud(no_vertex)
+
+
+@pytest.mark.parametrize("declared,actual", [("binary_big_endian", "<"), ("binary_little_endian", ">")])
+def test_wrong_endianness_is_reported(declared, actual):
+    data = _ply_bytes(_vertex_table(_cloud(200)), text=False, byte_order=actual)
+    stated = b"binary_little_endian" if actual == "<" else b"binary_big_endian"
+    wrong = data.replace(stated, declared.encode(), 1)
+    with pytest.raises(ParseError, match="byte-swapped") as info:
+        read_cloud(wrong)
+    assert declared in info.value.message
+
+
+def test_wrong_endianness_of_small_integer_floats():
+    """Floats like 1.0, 2.0 turn into denormals when swapped, not into huge values."""
+    grid = np.stack(np.meshgrid(*[np.arange(1.0, 5.0)] * 3), axis=-1).reshape(-1, 3)
+    table = np.empty(len(grid), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    table["x"], table["y"], table["z"] = grid.T
+    data = _ply_bytes(table, text=False).replace(b"binary_little_endian", b"binary_big_endian", 1)
+    with pytest.raises(ParseError, match="byte-swapped"):
+        read_cloud(data)
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "ascii"])
+def test_absurd_vertex_count_is_refused_quickly_without_allocating(fmt):
+    data = _binary_header(10**12, fmt) + b"\x00" * 1200
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(ParseError, match="1000000000000 vertices"):
+            read_cloud(data)
+        elapsed = time.perf_counter() - t0
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert elapsed < 1.0
+    assert peak < 10 * 2**20
+    with pytest.raises(LimitExceeded, match="limit of 1000"):
+        read_cloud(data, max_points=1000)
+
+
+def test_max_points_applies_to_every_format():
+    points = _cloud(20)
+    sources = [
+        _ply_bytes(_vertex_table(points), text=False),
+        "\n".join(_text_rows(points)).encode(),
+        _off_text(points, np.zeros((0, 3), dtype=int)).encode(),
+        _npy_bytes(points),
+    ]
+    for data in sources:
+        with pytest.raises(LimitExceeded, match="20 points"):
+            read_cloud(data, max_points=19)
+        assert read_cloud(data, max_points=20).n_points == 20
+
+
+def test_ply_with_no_vertices_is_degenerate():
+    with pytest.raises(DegenerateInput, match="no points"):
+        read_cloud(_ascii_ply(0, []))
+
+
+def test_ply_declared_but_content_is_text_gets_a_hint():
+    data = _ply_bytes(_vertex_table(_cloud(5)), text=True)
+    with pytest.raises(ParseError, match="looks like PLY"):
+        read_cloud(data, "xyz")
+
+
+# --------------------------------------------------------------------------- other malformed input
+
+
+def test_empty_input():
+    with pytest.raises(ParseError, match="empty"):
+        read_cloud(b"")
+    with pytest.raises(ParseError, match="no data lines"):
+        read_cloud(b"\n  \n# only a comment\n", "xyz")
+
+
+def test_random_bytes():
+    blob = np.random.default_rng(1).integers(0, 256, 5000, dtype=np.uint8).tobytes()
+    with pytest.raises(UnsupportedFormat, match="unrecognised content"):
+        read_cloud(blob)
+    with pytest.raises(ParseError, match="not a PLY file"):
+        read_cloud(blob, filename="upload.ply")
+    with pytest.raises(ParseError, match="binary content|not valid UTF-8"):
+        read_cloud(blob, "xyz")
+    with pytest.raises(ParseError, match="NPY"):
+        read_cloud(blob, "npy")
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf"])
+def test_non_finite_coordinates_name_the_first_bad_row(bad):
+    points = _cloud(12)
+    rows = _text_rows(points)
+    rows[7] = f"1.0 {bad} 2.0"
+    rows[9] = f"{bad} 1.0 2.0"
+    with pytest.raises(InputError, match="point 7 has a non-finite coordinate") as info:
+        read_cloud(("x y z\n" + "\n".join(rows)).encode(), "txt")
+    assert info.value.where == "line 9"
+
+    table = _vertex_table(points)
+    table["y"][5] = float(bad)
+    with pytest.raises(InputError, match="point 5") as info:
+        read_cloud(_ply_bytes(table, text=False))
+    assert info.value.where == "vertex 5"
+
+    array = points.copy()
+    array[3, 2] = float(bad)
+    with pytest.raises(InputError) as info:
+        read_cloud(_npy_bytes(array))
+    assert info.value.where == "row 3"
+
+
+def test_text_columns_errors_name_the_line():
+    rows = _text_rows(RNG.normal(size=(6, 3)))
+    rows[3] = "1.0 2.0 three"
+    with pytest.raises(ParseError, match="cannot read 'three'") as info:
+        read_cloud(("\n".join(rows)).encode(), "xyz")
+    assert info.value.where == "line 4"
+    rows[3] = "1.0 2.0 3.0 4.0"
+    with pytest.raises(ParseError, match="expected 3 columns.*found 4") as info:
+        read_cloud(("\n".join(rows)).encode(), "xyz")
+    assert info.value.where == "line 4"
+    with pytest.raises(ParseError, match="at least 3 numeric columns"):
+        read_cloud(b"1 2\n3 4\n", "xyz")
+    with pytest.raises(ParseError, match="only a header line"):
+        read_cloud(b"x,y,z\n", "csv")
+    with pytest.raises(ParseError, match="header line has 2 names"):
+        read_cloud(b"x,y\n1,2,3\n", "csv")
+
+
+def test_off_errors():
+    points = RNG.normal(size=(5, 3))
+    faces = np.array([[0, 1, 2]])
+    with pytest.raises(ParseError, match="announces 9 vertices") as info:
+        read_cloud(_off_text(points, faces, counts_line="9 1 0").encode(), "off")
+    assert info.value.where == "line 2"
+    with pytest.raises(ParseError, match="expected the keyword OFF"):
+        read_cloud(b"MESH\n3 0 0\n0 0 0\n1 0 0\n0 1 0\n", "off")
+    with pytest.raises(ParseError, match="integer counts"):
+        read_cloud(b"OFF\nthree 0 0\n", "off")
+    with pytest.raises(UnsupportedFormat, match="4OFF"):
+        read_cloud(b"4OFF\n1 0 0\n0 0 0 1\n")
+    text = _off_text(points, faces).splitlines()
+    text[4] = "0.5 oops 0.5"
+    with pytest.raises(ParseError, match="vertex 2: cannot read 'oops'") as info:
+        read_cloud("\n".join(text).encode(), "off")
+    assert info.value.where == "line 5"
+
+
+def test_npy_errors():
+    with pytest.raises(ParseError, match=r"shape \(N, 3\)"):
+        read_cloud(_npy_bytes(np.zeros((10, 2))))
+    with pytest.raises(ParseError, match="floats or integers"):
+        read_cloud(_npy_bytes(np.zeros((10, 3), dtype=complex)))
+    buffer = io.BytesIO()
+    np.save(buffer, np.array([[1, 2, 3]], dtype=object), allow_pickle=True)
+    with pytest.raises(UnsupportedFormat, match="pickle"):
+        read_cloud(buffer.getvalue())
+    with pytest.raises(ParseError, match="truncated NPY"):
+        read_cloud(_npy_bytes(np.zeros((100, 3)))[:-8])
+
+
+def test_unsupported_formats_and_unreadable_paths(tmp_path):
+    with pytest.raises(UnsupportedFormat, match="unsupported format 'obj'"):
+        read_cloud(b"v 0 0 0\n", "obj")
+    with pytest.raises(UnsupportedFormat, match="PCD"):
+        read_cloud(b"whatever", filename="scan.pcd")
+    with pytest.raises(UnsupportedFormat, match="compressed"):
+        read_cloud(tmp_path / "x.ply.gz")
+    with pytest.raises(InputError, match="cannot read"):
+        read_cloud(tmp_path / "missing.ply")
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cut=st.integers(min_value=0, max_value=2000), flips=st.lists(st.tuples(st.integers(0, 2000),
+                                                                              st.integers(0, 255)), max_size=4),
+       fmt=st.sampled_from(["ply_le", "ply_ascii", "off", "xyz", "npy"]))
+def test_damaged_files_raise_only_volseg_errors(cut, flips, fmt):
+    """Truncated or corrupted files either read or fail with a VolsegError, never a raw one."""
+    points = _cloud(30)
+    originals = {
+        "ply_le": _ply_bytes(_vertex_table(points), text=False, faces=np.array([[0, 1, 2]])),
+        "ply_ascii": _ply_bytes(_vertex_table(points), text=True, faces=np.array([[0, 1, 2]])),
+        "off": _off_text(points, np.array([[0, 1, 2]])).encode(),
+        "xyz": "\n".join(_text_rows(points)).encode(),
+        "npy": _npy_bytes(points),
+    }
+    data = bytearray(originals[fmt][: max(1, len(originals[fmt]) - cut)])
+    for position, value in flips:
+        data[position % len(data)] = value
+    try:
+        cloud = read_cloud(bytes(data))
+    except VolsegError as exc:
+        assert exc.message
+    else:
+        assert cloud.points.ndim == 2 and cloud.points.shape[1] == 3
+
+
+# --------------------------------------------------------------------------- validate
+
+
+def test_validate_returns_float64_input_unchanged():
+    points = RNG.normal(size=(30, 3)).astype(np.float32)
+    out = validate_points(points)
+    assert out.dtype == np.float64 and out.flags.c_contiguous and out.shape == (30, 3)
+    np.testing.assert_array_equal(out, points)
+
+
+def test_validate_rejects_wrong_shapes_and_non_numbers():
+    with pytest.raises(InputError, match=r"shape \(N, 3\)"):
+        validate_points(np.zeros((10, 2)))
+    with pytest.raises(InputError, match=r"shape \(N, 3\)"):
+        validate_points(np.zeros(30))
+    with pytest.raises(InputError, match="numbers"):
+        validate_points([["a", "b", "c"]] * 12)
+
+
+def test_validate_names_first_non_finite_point():
+    points = RNG.normal(size=(30, 3))
+    points[11, 0] = np.nan
+    points[20, 2] = np.inf
+    with pytest.raises(InputError, match="point 11") as info:
+        validate_points(points)
+    assert info.value.where == "point 11"
+    assert not isinstance(info.value, DegenerateInput)
+
+
+def test_validate_counts_distinct_points_not_rows():
+    distinct = RNG.normal(size=(9, 3))
+    points = np.concatenate([distinct] * 6)
+    with pytest.raises(DegenerateInput, match="only 9 distinct point.*54 given.*at least 10"):
+        validate_points(points)
+    assert validate_points(points, min_points=9).shape == (54, 3)
+
+
+def test_validate_rejects_collinear_and_coplanar_clouds():
+    t = RNG.normal(size=(50, 1))
+    direction = np.array([[0.3, -1.2, 2.0]])
+    with pytest.raises(DegenerateInput, match="collinear"):
+        validate_points(np.array([5.0, 1.0, -2.0]) + t * direction)
+    basis = np.linalg.qr(RNG.normal(size=(3, 3)))[0][:, :2]  # a tilted plane through an offset
+    planar = RNG.normal(size=(50, 2)) @ basis.T + 1000.0
+    with pytest.raises(DegenerateInput, match="coplanar"):
+        validate_points(planar)
+    thin = planar + 1e-4 * RNG.normal(size=(50, 1)) * np.cross(basis[:, 0], basis[:, 1])
+    assert validate_points(thin).shape == (50, 3)  # thin but volumetric is fine
+
+
+def test_validate_rejects_coordinates_that_overflow_when_squared():
+    points = RNG.normal(size=(20, 3))
+    points[4] *= 1e300
+    with pytest.raises(InputError, match="point 4.*larger than 1e\\+150") as info:
+        validate_points(points)
+    assert info.value.where == "point 4"
+    assert validate_points(RNG.normal(size=(20, 3)) * 1e149).shape == (20, 3)
+
+
+def test_distinct_points_removes_duplicates_with_a_warning(caplog):
+    base = RNG.normal(size=(15, 3))
+    order = RNG.permutation(np.concatenate([np.arange(15), [2, 7, 7, 0]]))
+    points = base[order]
+    with caplog.at_level(logging.WARNING, logger="volseg.validate"):
+        unique, inverse = distinct_points(points)
+    assert unique.shape == (15, 3)
+    assert inverse.dtype == np.int64 and inverse.shape == (19,)
+    np.testing.assert_array_equal(unique[inverse], points)
+    first_occurrence = sorted(np.unique(order, return_index=True)[1])
+    np.testing.assert_array_equal(unique, points[first_occurrence])
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "removed 4 duplicate" in warnings[0].getMessage()
+
+
+def test_distinct_points_without_duplicates_is_silent_identity(caplog):
+    points = RNG.normal(size=(25, 3))
+    with caplog.at_level(logging.WARNING, logger="volseg.validate"):
+        unique, inverse = distinct_points(points)
+    np.testing.assert_array_equal(unique, points)
+    np.testing.assert_array_equal(inverse, np.arange(25))
+    assert not caplog.records
+
+
+def test_distinct_points_is_exact_not_approximate():
+    points = RNG.normal(size=(12, 3))
+    points = np.concatenate([points, points[:1] + np.array([[0.0, 0.0, np.spacing(points[0, 2])]])])
+    unique, _ = distinct_points(points)
+    assert unique.shape == (13, 3)
+
+
+# --------------------------------------------------------------------------- shared data
+
+
+def test_stanford_bunny_zipper_ascii_ply():
+    path = shared_path("models", "bunny_stanford", "bun_zipper.ply")
+    cloud = read_cloud(path)
+    assert cloud.points.shape == (35947, 3)
+    assert cloud.properties.dtype.names == ("x", "y", "z", "confidence", "intensity")
+    lines = path.read_bytes().splitlines()
+    first = lines.index(b"end_header") + 1
+    expected = np.loadtxt(lines[first: first + 35947], dtype=np.float32)
+    np.testing.assert_array_equal(cloud.points, expected[:, :3].astype(np.float64))
+    np.testing.assert_array_equal(cloud.properties["confidence"], expected[:, 3])
+    np.testing.assert_array_equal(cloud.properties["intensity"], expected[:, 4])
+
+
+def test_horse_binary_ply_with_normals():
+    o3d = _open3d()
+    path = shared_path("models", "horse", "horse_cyberware.ply")
+    cloud = read_cloud(path)
+    assert cloud.points.shape == (48485, 3)
+    assert cloud.properties.dtype.names == ("x", "y", "z", "nx", "ny", "nz")
+    reference = o3d.io.read_point_cloud(str(path))
+    np.testing.assert_array_equal(cloud.points, np.asarray(reference.points))
+    normals = np.stack([cloud.properties[c] for c in ("nx", "ny", "nz")], axis=1)
+    np.testing.assert_allclose(normals, np.asarray(reference.normals), rtol=1e-6)
+
+
+def test_range_scan_with_range_grid_element():
+    o3d = _open3d()
+    path = shared_path("scans", "bunny_range", "bun000.ply")
+    t0 = time.perf_counter()
+    cloud = read_cloud(path)
+    assert time.perf_counter() - t0 < 3.0  # the 204,800-row range_grid is skipped, not parsed
+    assert cloud.points.shape == (40256, 3)
+    assert cloud.properties.dtype.names == ("x", "y", "z")
+    # Open3D parses the ASCII numbers as doubles; the file declares float32.
+    reference = np.asarray(o3d.io.read_point_cloud(str(path)).points).astype(np.float32)
+    np.testing.assert_array_equal(cloud.points, reference.astype(np.float64))
+
+
+def test_psb_off_mesh():
+    trimesh = pytest.importorskip("trimesh")
+    path = shared_path("psb", "off", "1.off")
+    cloud = read_cloud(path)
+    assert cloud.format == "off"
+    assert cloud.points.shape == (4706, 3)
+    reference = trimesh.load(path, process=False)
+    np.testing.assert_array_equal(cloud.points, np.asarray(reference.vertices))
+    validate_points(cloud.points)
+
+
+def _open3d():
+    try:
+        import open3d
+    except ImportError as exc:  # e.g. libusb missing on a minimal machine
+        pytest.skip(f"open3d not importable: {exc}")
+    return open3d

@@ -1,0 +1,270 @@
+"""``volseg eigen`` and ``volseg segment``: the pipeline from the command line.
+
+Both print a line per stage to stderr when it is a terminal (or with ``--progress``)
+and always end with a one-line summary on stdout.  Input errors exit with status 2
+and a message that names the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import VolsegError
+from .params import DensityParams, EigenParams, GridParams, SegmentationParams
+
+log = logging.getLogger(__name__)
+
+_STATE = "state"
+
+
+# ----------------------------------------------------------------------------- options
+
+
+def _add_density_grid_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("density and grid (paper §3.1)")
+    d = DensityParams()
+    gp = GridParams()
+    g.add_argument("--radii", choices=["delaunay", "knn"], default=d.radii,
+                   help="radius estimate: Delaunay neighbours without long edges, or k nearest neighbours")
+    g.add_argument("--knn", type=int, default=d.knn, help="k of the knn radius estimate")
+    g.add_argument("--long-edge-factor", type=float, default=d.long_edge_factor,
+                   help="drop Delaunay edges longer than this times the median 6-NN distance")
+    g.add_argument("--b0", type=float, default=d.b0, help="blobbyness b0 of the protein model (1/Å²)")
+    g.add_argument("--d-atoms", type=float, default=d.d_atoms, help="mean neighbour distance of atoms (Å)")
+    g.add_argument("--b", type=float, default=None,
+                   help="blobbyness b itself (1/length² in the input's unit); overrides --b0/--d-atoms")
+    g.add_argument("--spacing", type=float, default=None, help="grid spacing h (input's length unit)")
+    g.add_argument("--resolution", type=int, default=None,
+                   help="cells along the longest side of the padded bounding box (instead of --spacing)")
+    g.add_argument("--spacing-factor", type=float, default=gp.spacing_factor,
+                   help="default spacing = this × mean point radius")
+
+
+def _add_eigen_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("operator and eigensolver (paper §3.2)")
+    e = EigenParams()
+    g.add_argument("--k", type=int, default=e.k, help="number of eigenpairs, λ0 = 0 included")
+    g.add_argument("--operator", choices=["volseg", "paper"], default=e.operator,
+                   help="'volseg' = constants-reproducing basis + normal term; 'paper' = as printed")
+    g.add_argument("--normal-weight", type=float, default=None,
+                   help="ε of the normal-derivative term (default 0.1 for volseg, 0 for paper)")
+    g.add_argument("--quadrature", type=int, default=e.quadrature, help="Gauss points per axis and cell")
+    g.add_argument("--solver", default=e.solver,
+                   choices=["auto", "lobpcg-pardiso", "arpack-pardiso", "lobpcg-cholmod", "arpack-cholmod",
+                            "lobpcg-amg", "scipy"],
+                   help="eigensolver (see docs/method.md for which wins at which size)")
+    g.add_argument("--tol", type=float, default=e.tol, help="relative residual tolerance")
+
+
+def _add_segment_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("segmentation (paper §4)")
+    s = SegmentationParams()
+    g.add_argument("--regions", type=int, choices=[2, 4], default=s.regions, help="number of regions")
+    g.add_argument("--modes", default=None,
+                   help="comma-separated modes, 1-based over non-constant eigenfunctions (default 1 for two "
+                        "regions, 1,2 for four)")
+    g.add_argument("--mu", type=float, default=s.mu, help="split-Bregman penalty μ")
+    g.add_argument("--seg-tol", type=float, default=s.tol, help="ε0: stop when ‖ψⁿ⁺¹−ψⁿ‖/√n ≤ this")
+    g.add_argument("--max-iter", type=int, default=s.max_iter, help="N0: at most this many iterations")
+    g.add_argument("--stable-iter", type=int, default=s.stable_iter,
+                   help="stop when the labels have not changed for this many iterations")
+    g.add_argument("--init", choices=["sign", "kmeans"], default=s.init, help="initial partition")
+
+
+def _density_params(a) -> tuple[DensityParams, GridParams]:
+    d = DensityParams(radii=a.radii, knn=a.knn, long_edge_factor=a.long_edge_factor, b0=a.b0,
+                      d_atoms=a.d_atoms, b=a.b)
+    g = GridParams(spacing=a.spacing, resolution=a.resolution, spacing_factor=a.spacing_factor)
+    return d, g
+
+
+def _eigen_params(a) -> EigenParams:
+    return EigenParams(k=a.k, operator=a.operator, normal_weight=a.normal_weight, quadrature=a.quadrature,
+                       solver=a.solver, tol=a.tol)
+
+
+def _segment_params(a) -> SegmentationParams:
+    modes = [int(m) for m in a.modes.split(",")] if a.modes else None
+    return SegmentationParams(regions=a.regions, modes=modes, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
+                              stable_iter=a.stable_iter, init=a.init)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+class _Reporter:
+    """Progress lines on stderr (a terminal, or when asked)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._last = ""
+
+    def stage(self, name: str):
+        def progress(fraction: float, message: str) -> None:
+            line = f"[{name}] {100 * fraction:5.1f}%  {message}"
+            if self.enabled and line != self._last:
+                print(line, file=sys.stderr, flush=True)
+                self._last = line
+
+        return progress
+
+
+def save_result(directory: Path, result) -> None:
+    """Write a stage result as ``*.npy`` files plus ``meta.json``."""
+    directory.mkdir(parents=True, exist_ok=True)
+    arrays, meta = result.to_arrays()
+    for name, arr in arrays.items():
+        np.save(directory / f"{name}.npy", np.asarray(arr), allow_pickle=False)
+    (directory / "meta.json").write_text(json.dumps(meta, indent=1, default=float))
+
+
+def load_result(directory: Path, cls):
+    meta = json.loads((directory / "meta.json").read_text())
+    arrays = {p.stem: np.load(p, allow_pickle=False) for p in directory.glob("*.npy")}
+    return cls.from_arrays(arrays, meta)
+
+
+def write_eigen_outputs(outdir: Path, dens, eig) -> None:
+    """eigenvalues.json, point_values.npy, coefficients and the volumes (NPY and NRRD)."""
+    from .output import write_volume_nrrd
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    g = eig.grid
+    doc = {
+        "eigenvalues": [float(v) for v in eig.eigenvalues],
+        "tangential_fraction": [None if not np.isfinite(v) else float(v) for v in eig.tangential_fraction],
+        "grid": {"shape": list(g.shape), "spacing": g.spacing, "origin": list(g.origin)},
+        "nodes_in_omega": int(eig.omega_index.shape[0]),
+        "unknowns": int(eig.stats.get("unknowns", 0)),
+        "points": dens.n_input,
+        "b": dens.b,
+        "stats": eig.stats,
+    }
+    (outdir / "eigenvalues.json").write_text(json.dumps(doc, indent=1, default=float))
+    np.save(outdir / "point_values.npy", eig.point_values)
+    np.save(outdir / "coefficients.npy", eig.bspline_coefficients)
+    np.save(outdir / "coefficient_nodes.npy", eig.bspline_index)
+    volumes = np.stack([eig.volume(j) for j in range(eig.k)])
+    np.save(outdir / "volumes.npy", volumes)
+    vol_dir = outdir / "volumes"
+    vol_dir.mkdir(exist_ok=True)
+    for j in range(eig.k):
+        write_volume_nrrd(vol_dir / f"mode_{j:02d}.nrrd", volumes[j], g.origin, g.spacing)
+    save_result(outdir / _STATE / "density", dens)
+    save_result(outdir / _STATE / "eigen", eig)
+
+
+def _run_eigen_stages(a, reporter):
+    from .io import read_cloud
+    from .pipeline import compute_density, compute_eigen
+
+    t0 = time.perf_counter()
+    cloud = read_cloud(a.input)
+    t_read = time.perf_counter() - t0
+    dens = compute_density(cloud.points, *_density_params(a), progress=reporter.stage("density"))
+    eig = compute_eigen(dens, _eigen_params(a), progress=reporter.stage("eigensolve"))
+    return cloud, dens, eig, t_read
+
+
+def _eigen_summary(dens, eig, t_read) -> str:
+    s = dens.stats
+    e = eig.stats
+    return (
+        f"{s['points']} points, {e['nodes_in_omega']} nodes in Ω, {e['unknowns']} unknowns, "
+        f"{e['nonzeros']} non-zeros; seconds: read {t_read:.2f}, radii {s['seconds_radii']:.2f}, "
+        f"density {s['seconds_density']:.2f}, assembly {e['seconds_assembly']:.2f}, "
+        f"eigensolve {e['seconds_eigensolve']:.2f} ({e['solver']})"
+    )
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_eigen(a) -> int:
+    reporter = _Reporter(a.progress or sys.stderr.isatty())
+    try:
+        cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
+        write_eigen_outputs(Path(a.output), dens, eig)
+    except VolsegError as exc:
+        print(f"volseg eigen: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
+        return 2
+    print(_eigen_summary(dens, eig, t_read))
+    return 0
+
+
+def cmd_segment(a) -> int:
+    from .io import read_cloud
+    from .output import write_labelled_ply, write_labels
+    from .pipeline import DensityResult, EigenResult, compute_segmentation
+
+    reporter = _Reporter(a.progress or sys.stderr.isatty())
+    try:
+        seg_params = _segment_params(a)
+        if a.eigen_dir:
+            state = Path(a.eigen_dir) / _STATE
+            t0 = time.perf_counter()
+            cloud = read_cloud(a.input)
+            t_read = time.perf_counter() - t0
+            dens = load_result(state / "density", DensityResult)
+            eig = load_result(state / "eigen", EigenResult)
+            if dens.n_input != cloud.points.shape[0]:
+                raise VolsegError(f"{a.eigen_dir} was computed for {dens.n_input} points, the input has "
+                                  f"{cloud.points.shape[0]}", code="mismatch")
+        else:
+            cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
+        if max(seg_params.effective_modes) >= eig.k:
+            raise VolsegError(f"modes {seg_params.effective_modes} need k > {max(seg_params.effective_modes)} "
+                              f"eigenpairs; there are {eig.k}", code="invalid_spec")
+        seg = compute_segmentation(dens, eig, seg_params, progress=reporter.stage("segmentation"))
+        write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
+        if a.labels:
+            fmt = Path(a.labels).suffix.lstrip(".").lower() or "npy"
+            write_labels(a.labels, seg.labels, fmt if fmt in ("npy", "json", "csv") else "npy")
+        if a.eigen_out and not a.eigen_dir:
+            write_eigen_outputs(Path(a.eigen_out), dens, eig)
+    except VolsegError as exc:
+        print(f"volseg segment: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
+        return 2
+    sizes = ", ".join(f"{r['points']}" for r in seg.regions)
+    es = eig.stats
+    print(
+        f"{len(seg.regions)} regions ({sizes} points) from modes {seg.modes}; {seg.iterations} iterations "
+        f"({seg.stop_reason}); seconds: read {t_read:.2f}, density {dens.stats.get('seconds_radii', 0) + dens.stats.get('seconds_density', 0):.2f}, "
+        f"eigensolve {es.get('seconds_assembly', 0) + es.get('seconds_eigensolve', 0):.2f}"
+        f"{' (reused)' if a.eigen_dir else ''}, segmentation {seg.stats.get('seconds', 0):.2f}"
+    )
+    return 0
+
+
+def register(sub) -> None:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser("eigen", help="volumetric Laplace–Beltrami eigenpairs of a point cloud", formatter_class=fmt,
+                       description="Compute the k smallest eigenpairs of the level-set Laplace–Beltrami operator "
+                                   "on Ω = {φ ≥ 1} and write them to OUTDIR.")
+    p.add_argument("input", help="point cloud: PLY, XYZ/TXT/CSV, OFF or NPY")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory")
+    p.add_argument("--progress", action="store_true", help="progress lines even when stderr is not a terminal")
+    _add_density_grid_options(p)
+    _add_eigen_options(p)
+    p.set_defaults(func=cmd_eigen)
+
+    p = sub.add_parser("segment", help="segment a point cloud into parts (writes a labelled PLY)", formatter_class=fmt,
+                       description="Run density, eigensolve and VPCMS segmentation and write a labelled PLY.")
+    p.add_argument("input", help="point cloud: PLY, XYZ/TXT/CSV, OFF or NPY")
+    p.add_argument("-o", "--output", required=True, metavar="OUTPUT.ply", help="labelled PLY to write")
+    p.add_argument("--labels", default=None, metavar="OUT.npy", help="also write the labels (.npy, .json or .csv)")
+    p.add_argument("--eigen-dir", default=None, help="reuse the output directory of an earlier `volseg eigen`")
+    p.add_argument("--eigen-out", default=None, help="also write the eigen outputs to this directory")
+    p.add_argument("--ascii", action="store_true", help="ASCII PLY instead of binary little-endian")
+    p.add_argument("--progress", action="store_true", help="progress lines even when stderr is not a terminal")
+    _add_density_grid_options(p)
+    _add_eigen_options(p)
+    _add_segment_options(p)
+    p.set_defaults(func=cmd_segment)

@@ -1,0 +1,243 @@
+"""The k smallest eigenpairs of ``M f = λ C f`` (paper eq. 11).
+
+M is symmetric positive semi-definite with the constants in its kernel, C symmetric
+positive definite.  All solvers return C-orthonormal eigenvectors (``FᵀCF = I``,
+``FᵀMF = diag(λ)``, eq. 12), eigenvalues ascending, and check the relative residuals
+``‖M f − λ C f‖ / ‖M f‖+‖λ C f‖``.
+
+Solvers (``EigenParams.solver``), measured in ``benchmarks/bench_eigen.py``:
+
+``arpack-pardiso`` (the default, ``auto``, up to ~300k unknowns; ``arpack-cholmod`` without MKL)
+    ARPACK shift-invert (``eigsh(..., sigma=-s)``) with one MKL PARDISO factor of the
+    shifted operator (``pypardiso``).
+``lobpcg-pardiso``, ``lobpcg-cholmod``
+    Block LOBPCG whose preconditioner is an exact solve with the shifted operator
+    ``K = M + s C`` (``s`` a small positive shift so K is positive definite),
+    factorised once by CHOLMOD (``cholespy``).  With that preconditioner LOBPCG is a
+    block shift-invert iteration with Rayleigh–Ritz acceleration: every iteration
+    solves for the whole block at once, so the factor is reused for many right-hand
+    sides instead of ARPACK's one-vector-at-a-time solves.
+``lobpcg-amg``
+    LOBPCG preconditioned by a smoothed-aggregation AMG hierarchy (``pyamg``) of K;
+    no factor, so it fits where a direct factor does not.  The constant vector is
+    deflated (passed as a constraint) since it is known exactly.
+``scipy``
+    ARPACK shift-invert with SuperLU — scipy only, always available, slow.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from .errors import NumericalError
+from .params import EigenParams
+
+log = logging.getLogger(__name__)
+
+#: Unknowns up to which 'auto' uses the CHOLMOD factor (beyond: AMG-preconditioned LOBPCG).
+DIRECT_LIMIT = 300_000
+
+
+def _shift(stiffness: sp.csr_matrix, mass: sp.csr_matrix) -> float:
+    """A positive shift far below the smallest non-zero eigenvalue yet safe for Cholesky."""
+    ratio = np.median(stiffness.diagonal() / mass.diagonal())
+    return 1e-6 * float(ratio)
+
+
+class PardisoSolver:
+    """``K⁻¹ B`` through one MKL PARDISO factor of K (pypardiso; real SPD, upper triangle)."""
+
+    def __init__(self, matrix: sp.csr_matrix):
+        import pypardiso
+
+        self._upper = sp.triu(matrix, format="csr")
+        self._upper.sort_indices()
+        self._solver = pypardiso.PyPardisoSolver(mtype=2)
+        self._solver.set_phase(12)
+        self._solver._call_pardiso(self._upper, np.zeros((matrix.shape[0], 1)))
+        self._solver.set_phase(33)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        b = np.asfortranarray(rhs, dtype=np.float64)
+        return self._solver._call_pardiso(self._upper, b)
+
+
+def direct_backends() -> list[str]:
+    """Direct factorisations importable here, fastest first."""
+    out = []
+    for name, module in (("pardiso", "pypardiso"), ("cholmod", "cholespy")):
+        try:
+            __import__(module)
+            out.append(name)
+        except ImportError:  # pragma: no cover - depends on the installation
+            pass
+    return out
+
+
+class CholmodSolver:
+    """``K⁻¹ B`` for a block ``B`` through one CHOLMOD factor of K (cholespy)."""
+
+    def __init__(self, matrix: sp.csr_matrix):
+        from cholespy import CholeskySolverD, MatrixType
+
+        coo = sp.tril(matrix).tocoo()
+        self.n = matrix.shape[0]
+        self._solver = CholeskySolverD(
+            self.n,
+            np.ascontiguousarray(coo.row, dtype=np.int32),
+            np.ascontiguousarray(coo.col, dtype=np.int32),
+            np.ascontiguousarray(coo.data, dtype=np.float64),
+            MatrixType.COO,
+        )
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        b = np.ascontiguousarray(rhs, dtype=np.float64)
+        x = np.empty_like(b)
+        self._solver.solve(b, x)
+        return x
+
+
+def _constant_vector(mass: sp.csr_matrix) -> np.ndarray:
+    one = np.ones(mass.shape[0])
+    return one / np.sqrt(one @ (mass @ one))
+
+
+def _start_block(n: int, size: int, rng) -> np.ndarray:
+    return rng.standard_normal((n, size))
+
+
+def _finalise(stiffness, mass, vals, vecs, k):
+    order = np.argsort(vals)[:k]
+    vals, vecs = vals[order], vecs[:, order]
+    # C-orthonormalise (LOBPCG/ARPACK are close already) and Rayleigh–Ritz once more
+    gram = vecs.T @ (mass @ vecs)
+    chol = np.linalg.cholesky(0.5 * (gram + gram.T))
+    vecs = np.linalg.solve(chol, vecs.T).T
+    small = vecs.T @ (stiffness @ vecs)
+    theta, rot = np.linalg.eigh(0.5 * (small + small.T))
+    vecs = vecs @ rot
+    # a sign convention makes results reproducible: largest |entry| positive
+    idx = np.argmax(np.abs(vecs), axis=0)
+    vecs *= np.sign(vecs[idx, np.arange(vecs.shape[1])])
+    return theta, vecs
+
+
+def residuals(stiffness, mass, vals, vecs) -> np.ndarray:
+    mv = stiffness @ vecs
+    cv = (mass @ vecs) * vals
+    num = np.linalg.norm(mv - cv, axis=0)
+    den = np.linalg.norm(mv, axis=0) + np.linalg.norm(cv, axis=0)
+    return num / np.maximum(den, 1e-300)
+
+
+def _lobpcg(stiffness, mass, k, precondition, tol, progress, constraint=None, max_iter=200):
+    n = stiffness.shape[0]
+    rng = np.random.default_rng(0)
+    size = min(n - 1, k + max(4, k // 2))  # a few guard vectors speed convergence
+    x = _start_block(n, size, rng)
+    op = sla.LinearOperator((n, n), matvec=precondition, matmat=precondition, dtype=np.float64)
+    vals, vecs, hist = sla.lobpcg(
+        stiffness,
+        x,
+        B=mass,
+        M=op,
+        Y=constraint,
+        tol=tol,
+        maxiter=max_iter,
+        largest=False,
+        retResidualNormsHistory=True,
+    )
+    return vals, vecs, len(hist)
+
+
+def solve_eigenpairs(
+    stiffness: sp.csr_matrix,
+    mass: sp.csr_matrix,
+    params: EigenParams = EigenParams(),
+    progress: Callable[[float, str], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The ``params.k`` smallest eigenpairs of ``stiffness f = λ mass f``.
+
+    Parameters
+    ----------
+    stiffness : (n, n) sparse, symmetric positive semi-definite (M)
+    mass : (n, n) sparse, symmetric positive definite (C)
+    params : EigenParams
+        ``k``, ``solver`` and ``tol`` are used.
+
+    Returns
+    -------
+    eigenvalues : (k,) float64, ascending
+    eigenvectors : (n, k) float64, C-orthonormal
+    info : dict
+        solver, iterations, seconds of factorisation and iteration, max residual.
+    """
+    progress = progress or (lambda f, m: None)
+    n = stiffness.shape[0]
+    k = min(params.k, n - 1)
+    if k < 2:
+        raise NumericalError(f"only {n} unknowns: too few for {params.k} eigenpairs", where="grid")
+    solver = params.solver
+    if solver == "auto":
+        backends = direct_backends()
+        solver = f"arpack-{backends[0]}" if backends and n <= DIRECT_LIMIT else "lobpcg-amg"
+    shift = _shift(stiffness, mass)
+    shifted = (stiffness + shift * mass).tocsr()
+    t0 = time.perf_counter()
+    info: dict = {"solver": solver, "shift": shift}
+    iterations = 0
+    method, _, backend = solver.partition("-")
+    if backend in ("cholmod", "pardiso"):
+        factor = (PardisoSolver if backend == "pardiso" else CholmodSolver)(shifted)
+        t1 = time.perf_counter()
+        progress(0.2, "factorised")
+        if method == "lobpcg":
+            vals, vecs, iterations = _lobpcg(stiffness, mass, k, factor.solve, params.tol, progress)
+        else:
+            op = sla.LinearOperator((n, n), matvec=factor.solve, dtype=np.float64)
+            vals, vecs = sla.eigsh(stiffness, k=k, M=mass, sigma=-shift, which="LM", OPinv=op, tol=params.tol * 1e-2)
+    elif solver == "lobpcg-amg":
+        import pyamg
+
+        ml = pyamg.smoothed_aggregation_solver(shifted, symmetry="symmetric", max_coarse=2000)
+        amg = ml.aspreconditioner(cycle="V")
+        t1 = time.perf_counter()
+
+        def precondition(block):
+            block = np.atleast_2d(block.T).T if block.ndim == 1 else block
+            out = np.column_stack([amg @ block[:, j] for j in range(block.shape[1])])
+            return out
+
+        const = _constant_vector(mass)[:, None]
+        vals, vecs, iterations = _lobpcg(
+            stiffness, mass, k - 1, precondition, params.tol, progress, constraint=const, max_iter=500
+        )
+        vals = np.concatenate([[0.0], vals])
+        vecs = np.concatenate([const, vecs], axis=1)
+    elif solver == "scipy":
+        t1 = time.perf_counter()
+        vals, vecs = sla.eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=-shift, which="LM", tol=params.tol * 1e-2)
+    else:  # pragma: no cover - validated by the params model
+        raise ValueError(solver)
+    t2 = time.perf_counter()
+    vals, vecs = _finalise(stiffness, mass, np.asarray(vals), np.asarray(vecs), k)
+    res = residuals(stiffness, mass, vals, vecs)
+    info.update(
+        {
+            "iterations": int(iterations),
+            "seconds_factor": t1 - t0,
+            "seconds_iterate": t2 - t1,
+            "max_residual": float(res[1:].max()),
+        }
+    )
+    worst = float(res[1:].max()) if k > 1 else 0.0
+    if not np.isfinite(vals).all() or worst > max(1e3 * params.tol, 1e-4):
+        raise NumericalError(f"eigensolver {solver} did not converge (max relative residual {worst:.2e})")
+    log.info("eigenpairs: %s", info)
+    return vals, vecs, info

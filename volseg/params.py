@@ -1,0 +1,260 @@
+"""Parameters of the three stages, as pydantic models.
+
+One set of models serves the command line, the Python API and the REST API's job
+spec, so a parameter has one name, one default, one range and one explanation
+everywhere.  Every model forbids unknown fields: a misspelt parameter is an error,
+not a silently ignored default.
+
+The stages and their keys (see ``volseg.pipeline``):
+
+* density  <- ``DensityParams`` + ``GridParams``   (radii, φ on the grid)
+* eigen    <- ``EigenParams``                      (basis, matrices, eigenpairs)
+* segment  <- ``SegmentationParams``               (split Bregman, labels)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: b0 of Liu, Chen & Lu (2015), the blobbyness that suits atoms of proteins.
+B0_DEFAULT = 0.3875
+#: Mean distance between an atom and its neighbours used to rescale b0 to a point
+#: cloud (the paper does not print its value).  What matters is the product
+#: b·r̄² = b0·d_atoms²: with 2.0 it is 1.55, which gives a smooth field (each
+#: Gaussian's σ ≈ 0.57 r̄) and a shell Ω about 2.4 r̄ thick.  See docs/method.md.
+D_ATOMS_DEFAULT = 2.0
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    def canonical_json(self) -> str:
+        """JSON with sorted keys and every default spelt out (hash input)."""
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+
+class DensityParams(_Model):
+    """Radii of the points and the Gaussian density φ (paper §3.1, eq. 6)."""
+
+    radii: Literal["delaunay", "knn"] = Field(
+        "delaunay",
+        description="How the radius r_i of each point is estimated: 'delaunay' = mean distance to its "
+        "Voronoi (Delaunay) neighbours with long edges across hollow insides dropped (the paper's rule, "
+        "made robust); 'knn' = mean distance to its k nearest neighbours, faster on very large clouds.",
+    )
+    knn: int = Field(8, ge=3, le=64, description="k of the k-nearest-neighbour radius estimate.")
+    long_edge_factor: float = Field(
+        2.0,
+        gt=1.0,
+        le=20.0,
+        description="A Delaunay edge of point i counts as a neighbour edge only if it is at most this many "
+        "times the median distance from i to its 6 nearest neighbours (drops edges across the inside).",
+    )
+    b0: float = Field(B0_DEFAULT, gt=0, le=100, description="Blobbyness b0 of the protein model (eq. 6).")
+    d_atoms: float = Field(
+        D_ATOMS_DEFAULT,
+        gt=0,
+        le=100,
+        description="Mean neighbour distance of atoms (Å) used to rescale b0: b = (d_atoms / r̄)² b0, r̄ the "
+        "mean radius of the points.",
+    )
+    b: float | None = Field(
+        None,
+        gt=0,
+        description="Blobbyness b itself, in 1/length² of the input's unit; overrides b0 and d_atoms.",
+    )
+    cutoff: float = Field(
+        1e-6,
+        gt=0,
+        lt=1e-1,
+        description="Each Gaussian is evaluated only where it exceeds this value (the level of Ω is 1).",
+    )
+
+
+class GridParams(_Model):
+    """The rectilinear grid that carries φ, the B-splines and ψ."""
+
+    spacing: float | None = Field(
+        None, gt=0, description="Grid spacing h in the input's length unit (overrides the others)."
+    )
+    resolution: int | None = Field(
+        None,
+        ge=8,
+        le=1024,
+        description="Number of cells along the longest side of the padded bounding box.",
+    )
+    spacing_factor: float = Field(
+        1.0,
+        gt=0.1,
+        le=10.0,
+        description="Default spacing = this factor times the mean radius r̄ of the points; 1.0 gives a "
+        "typical scan 2 to 3 grid nodes in Ω per input point.",
+    )
+    max_nodes: int = Field(
+        60_000_000,
+        ge=1000,
+        description="Refuse grids with more nodes than this (the whole box, not only Ω).",
+    )
+
+    @model_validator(mode="after")
+    def _one_way(self) -> "GridParams":
+        if self.spacing is not None and self.resolution is not None:
+            raise ValueError("give at most one of 'spacing' and 'resolution'")
+        return self
+
+
+class EigenParams(_Model):
+    """Basis, operator and eigensolver (paper §3.2, eqs. 9–14)."""
+
+    k: int = Field(10, ge=2, le=64, description="Number of eigenpairs, the constant λ0 = 0 included.")
+    operator: Literal["volseg", "paper"] = Field(
+        "volseg",
+        description="'volseg': B-splines that reproduce constants on Ω (extended B-splines) and a "
+        "normal-derivative term of weight normal_weight; 'paper': one B-spline per node inside Ω and the "
+        "purely tangential stiffness, exactly as printed (non-constant first mode, through-thickness "
+        "modes; kept for comparison).",
+    )
+    normal_weight: float | None = Field(
+        None,
+        ge=0,
+        le=10,
+        description="ε of the stiffness term ε∫(n·∇f)(n·∇h)‖∇φ‖ that lifts through-thickness modes; "
+        "default 0.1 for 'volseg' and 0 for 'paper'.",
+    )
+    quadrature: int = Field(3, ge=2, le=5, description="Gauss points per axis and cell.")
+    solver: Literal[
+        "auto", "lobpcg-pardiso", "arpack-pardiso", "lobpcg-cholmod", "arpack-cholmod", "lobpcg-amg", "scipy"
+    ] = Field(
+        "auto",
+        description="Eigensolver: 'lobpcg-pardiso' / 'lobpcg-cholmod' = block LOBPCG preconditioned by a "
+        "direct factor (MKL PARDISO or CHOLMOD) of the shifted operator; 'arpack-…' = ARPACK shift-invert "
+        "with that factor; 'lobpcg-amg' = "
+        "LOBPCG with a pyamg preconditioner (no factor: large problems); 'scipy' = ARPACK shift-invert "
+        "with SuperLU (always available, slow); 'auto' picks by size.",
+    )
+    tol: float = Field(1e-8, gt=0, lt=1e-2, description="Relative residual tolerance of the eigenpairs.")
+
+    @property
+    def effective_normal_weight(self) -> float:
+        if self.normal_weight is not None:
+            return self.normal_weight
+        return 0.1 if self.operator == "volseg" else 0.0
+
+
+Modes = list[Annotated[int, Field(ge=1, le=63)]]
+
+
+class SegmentationParams(_Model):
+    """VPCMS model solved by split Bregman (paper §4, Algorithms 1 and 2)."""
+
+    regions: Literal[2, 4] = Field(2, description="Number of regions: 2 (Algorithm 1) or 4 (Algorithm 2).")
+    modes: Modes | None = Field(
+        None,
+        min_length=1,
+        max_length=16,
+        description="Eigenfunctions that make F, 1-based, counting only non-constant ones (mode 1 is "
+        "the first non-constant eigenfunction).  Default: [1] for 2 regions, [1, 2] for 4.",
+    )
+    weights: list[Annotated[float, Field(gt=0, le=1000)]] | None = Field(
+        None, description="λ_l per region (default all 1)."
+    )
+    mu: float = Field(
+        10.0,
+        gt=0,
+        le=1e6,
+        description="Split-Bregman penalty μ (eqs. 24–34).  It sets the speed, not the answer: the fixed "
+        "point minimises Σ gψ + Σ‖∇ψ‖ for any μ.  With F at unit RMS per mode the data term is O(1) per "
+        "node and the cut costs about 1 per grid face; a small μ moves ψ faster (step g/6μ) but makes the "
+        "energy oscillate, a large μ converges slowly.  10 gave monotone energies and 5–50 iterations on "
+        "the test shapes.",
+    )
+    tol: float = Field(
+        3e-4,
+        gt=0,
+        lt=1,
+        description="ε0: stop when the RMS change of ψ per node, ‖ψⁿ⁺¹ − ψⁿ‖₂ / √n (over both level sets "
+        "for 4 regions), is at most tol.",
+    )
+    max_iter: int = Field(300, ge=1, le=20000, description="N0: at most this many iterations.")
+    stable_iter: int = Field(
+        10,
+        ge=1,
+        le=1000,
+        description="Also stop when no node has changed region for this many consecutive iterations (ψ "
+        "need not become stationary: a few nodes keep moving below ½).",
+    )
+    init: Literal["sign", "kmeans"] = Field(
+        "sign",
+        description="Initial partition: 'sign' = signs of the chosen modes (2 regions: mode sign; 4 regions: "
+        "signs of the first two modes, or of one mode and of its deviation from the mean on each half); "
+        "'kmeans' = 2-/4-means of the normalised F (deterministic seed).",
+    )
+    boundary: Literal["neumann", "none"] = Field(
+        "neumann",
+        description="'neumann': ⟨∇ψ, ∇φ⟩ = 0 on ∂Ω, imposed by extending ψ onto the one-ring outside Ω with "
+        "a fixed sparse map (upwind discretisation of the condition at the ring nodes, in place of the "
+        "per-iteration least squares of eq. 30); 'none': ψ = 0 on the ring (zero padding, condition "
+        "ignored) — for comparison only.",
+    )
+
+    @field_validator("modes")
+    @classmethod
+    def _distinct(cls, v: list[int] | None) -> list[int] | None:
+        if v is not None and len(set(v)) != len(v):
+            raise ValueError("modes must be distinct")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "SegmentationParams":
+        if self.weights is not None and len(self.weights) != self.regions:
+            raise ValueError(f"weights needs one value per region ({self.regions})")
+        return self
+
+    @property
+    def effective_modes(self) -> list[int]:
+        if self.modes is not None:
+            return list(self.modes)
+        return [1] if self.regions == 2 else [1, 2]
+
+
+class Spec(_Model):
+    """Everything a job needs besides the cloud."""
+
+    density: DensityParams = DensityParams()
+    grid: GridParams = GridParams()
+    eigen: EigenParams = EigenParams()
+    segmentation: SegmentationParams = SegmentationParams()
+
+    @model_validator(mode="after")
+    def _modes_within_k(self) -> "Spec":
+        top = max(self.segmentation.effective_modes)
+        if top > self.eigen.k - 1:
+            raise ValueError(
+                f"segmentation.modes asks for mode {top} but eigen.k = {self.eigen.k} gives modes 1..{self.eigen.k - 1}"
+            )
+        return self
+
+
+def stage_key(*parts: str) -> str:
+    """SHA-256 over the parts, each a string (a parent key or a canonical JSON)."""
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:
+    return stage_key("grid", cloud_id, density.canonical_json(), grid.canonical_json())
+
+
+def eigen_key(grid_key_: str, eigen: EigenParams) -> str:
+    return stage_key("eigen", grid_key_, eigen.canonical_json())
+
+
+def segmentation_key(eigen_key_: str, seg: SegmentationParams) -> str:
+    return stage_key("segmentation", eigen_key_, seg.canonical_json())
