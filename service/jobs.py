@@ -42,7 +42,7 @@ def new_job_id() -> str:
 
 
 def is_job_id(value: str) -> bool:
-    return isinstance(value, str) and bool(JOB_ID_RE.match(value))
+    return isinstance(value, str) and bool(JOB_ID_RE.fullmatch(value))
 
 
 def overall_progress(stage: str, fraction: float) -> float:

@@ -56,7 +56,7 @@ class CorruptArtifact(StoreError):
 
 
 def is_key(value: str) -> bool:
-    return isinstance(value, str) and bool(_KEY_RE.match(value))
+    return isinstance(value, str) and bool(_KEY_RE.fullmatch(value))
 
 
 def _check(kind: str, key: str) -> None:
@@ -121,7 +121,7 @@ class ArtifactStore:
         if final.exists():
             return False
         for name in arrays:
-            if not _NAME_RE.match(name) or name in ("meta", "manifest"):
+            if not _NAME_RE.fullmatch(name) or name in ("meta", "manifest"):
                 raise InvalidKey(f"bad array name {name!r}")
         tmp = self.root / "tmp" / f"{kind}-{key[:16]}-{secrets.token_hex(8)}"
         tmp.mkdir(parents=True)

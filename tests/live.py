@@ -77,8 +77,10 @@ class _Proc:
             return
         import redis
 
+        from service.jobs import redis_client
+
         try:
-            r = redis.Redis.from_url(url)
+            r = redis_client(url, decode_responses=False)
             keys = list(r.scan_iter(match=self.env["VOLSEG_KEY_PREFIX"] + ":*", count=1000))
             for i in range(0, len(keys), 500):
                 r.delete(*keys[i:i + 500])

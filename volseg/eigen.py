@@ -156,6 +156,21 @@ def _lobpcg(stiffness, mass, k, precondition, tol, progress, constraint=None, ma
     return vals, vecs, len(hist)
 
 
+def _lobpcg_deflated(stiffness, mass, k, precondition, tol, progress, max_iter=200):
+    """LOBPCG for the k − 1 smallest non-constant pairs, the known constant pair prepended.
+
+    The constant is exactly in the kernel when the basis reproduces constants; passing
+    it as a constraint keeps LOBPCG's Rayleigh–Ritz away from a near-singular Gram
+    matrix.  For the 'paper' basis λ0 is not 0, and deflation would be wrong: there
+    the constant is not an eigenvector, so we do not deflate.
+    """
+    const = _constant_vector(mass)[:, None]
+    if np.abs(stiffness @ const).max() > 1e-8 * abs(stiffness.diagonal()).max():
+        return _lobpcg(stiffness, mass, k, precondition, tol, progress, max_iter=max_iter)
+    vals, vecs, iterations = _lobpcg(stiffness, mass, k - 1, precondition, tol, progress, const, max_iter)
+    return np.concatenate([[0.0], vals]), np.concatenate([const, vecs], axis=1), iterations
+
+
 def solve_eigenpairs(
     stiffness: sp.csr_matrix,
     mass: sp.csr_matrix,
@@ -198,7 +213,7 @@ def solve_eigenpairs(
         t1 = time.perf_counter()
         progress(0.2, "factorised")
         if method == "lobpcg":
-            vals, vecs, iterations = _lobpcg(stiffness, mass, k, factor.solve, params.tol, progress)
+            vals, vecs, iterations = _lobpcg_deflated(stiffness, mass, k, factor.solve, params.tol, progress)
         else:
             op = sla.LinearOperator((n, n), matvec=factor.solve, dtype=np.float64)
             vals, vecs = sla.eigsh(stiffness, k=k, M=mass, sigma=-shift, which="LM", OPinv=op, tol=params.tol * 1e-2)
@@ -214,12 +229,7 @@ def solve_eigenpairs(
             out = np.column_stack([amg @ block[:, j] for j in range(block.shape[1])])
             return out
 
-        const = _constant_vector(mass)[:, None]
-        vals, vecs, iterations = _lobpcg(
-            stiffness, mass, k - 1, precondition, params.tol, progress, constraint=const, max_iter=500
-        )
-        vals = np.concatenate([[0.0], vals])
-        vecs = np.concatenate([const, vecs], axis=1)
+        vals, vecs, iterations = _lobpcg_deflated(stiffness, mass, k, precondition, params.tol, progress, 500)
     elif solver == "scipy":
         t1 = time.perf_counter()
         vals, vecs = sla.eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=-shift, which="LM", tol=params.tol * 1e-2)

@@ -40,11 +40,13 @@ class _Model(BaseModel):
 class DensityParams(_Model):
     """Radii of the points and the Gaussian density φ (paper §3.1, eq. 6)."""
 
-    radii: Literal["delaunay", "knn"] = Field(
-        "delaunay",
-        description="How the radius r_i of each point is estimated: 'delaunay' = mean distance to its "
-        "Voronoi (Delaunay) neighbours with long edges across hollow insides dropped (the paper's rule, "
-        "made robust); 'knn' = mean distance to its k nearest neighbours, faster on very large clouds.",
+    radii: Literal["knn", "delaunay"] = Field(
+        "knn",
+        description="How the radius r_i of each point is estimated: 'knn' = mean distance to its k nearest "
+        "neighbours (default: fast, and exactly invariant under permutation, translation and rotation); "
+        "'delaunay' = mean distance to its Voronoi (Delaunay) neighbours with long edges across hollow "
+        "insides dropped (the paper's rule, made robust; on surface samples the local Delaunay edges are "
+        "ill-conditioned, so r_i depends on the input order — see docs/method.md).",
     )
     knn: int = Field(8, ge=3, le=64, description="k of the k-nearest-neighbour radius estimate.")
     long_edge_factor: float = Field(
@@ -88,11 +90,12 @@ class GridParams(_Model):
         description="Number of cells along the longest side of the padded bounding box.",
     )
     spacing_factor: float = Field(
-        1.0,
+        0.85,
         gt=0.1,
         le=10.0,
-        description="Default spacing = this factor times the mean radius r̄ of the points; 1.0 gives a "
-        "typical scan 2 to 3 grid nodes in Ω per input point.",
+        description="Default spacing = this factor times the mean radius r̄ of the points; 0.85 gives a "
+        "typical scan about 2.5 grid nodes in Ω per input point (Stanford Bunny 2.51, its res2 decimation "
+        "2.61; the paper's Bunny had 2.76).",
     )
     max_nodes: int = Field(
         60_000_000,

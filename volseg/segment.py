@@ -31,9 +31,9 @@ quadratic ``min gᵀψ + μ/2 ‖d − Gψ − b‖²`` whose optimality conditi
 ``μ GᵀG ψ = μ Gᵀ(d − b) − g`` (eq. 29), and one red–black Gauss–Seidel sweep of
 it, projected to [0, 1], is eq. 31 exactly at every node whose six neighbours are
 in Ω.  Because the divergence is the exact adjoint of the gradient including the
-extension, the split-Bregman fixed point is the minimiser of the discrete
-relaxed energy for any μ (μ only sets the speed), with the Neumann condition
-built into the operator.
+extension, a fixed point of the iteration (for fixed region means) is the
+minimiser of the discrete relaxed energy whatever μ (μ only sets the speed), with
+the Neumann condition built into the operator.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from .params import SegmentationParams
 
 log = logging.getLogger(__name__)
 
-__all__ = ["split_bregman_two_phase", "split_bregman_four_phase", "segment_eigenfunctions"]
+__all__ = ["split_bregman_two_phase", "split_bregman_four_phase", "initial_labels", "segment_eigenfunctions"]
 
 Progress = Callable[[float, str], None]
 
@@ -72,8 +72,9 @@ class _Operator:
     """Discrete gradient on the nodes of Ω with the boundary condition built in.
 
     The nodes are numbered internally in red–black order (all nodes with even
-    i + j + k, counted from the corner of Ω's bounding box, first), so that each half-sweep of Gauss–Seidel works on a
-    contiguous slice; ``perm[internal] = position in flat C order``.
+    i + j + k, counted from the corner of Ω's bounding box, first), so that each
+    half-sweep of Gauss–Seidel works on a contiguous slice;
+    ``perm[internal] = position in flat C order``.
 
     Attributes
     ----------
@@ -218,10 +219,9 @@ def _extension_matrix(
     if y.nnz:
         terms.append(y @ p0)
     coo = [t.tocoo() for t in terms]
-    ext = sp.csr_matrix(
-        (np.concatenate([c.data for c in coo]), (np.concatenate([c.row for c in coo]), np.concatenate([c.col for c in coo]))),
-        shape=(m, n),
-    )  # duplicates summed
+    rows = np.concatenate([c.row for c in coo])
+    cols = np.concatenate([c.col for c in coo])
+    ext = sp.csr_matrix((np.concatenate([c.data for c in coo]), (rows, cols)), shape=(m, n))  # sums duplicates
     rs = np.asarray(ext.sum(axis=1)).ravel()
     ext = sp.diags(1.0 / rs) @ ext  # restores exact row sums after the pruning
     return ext.tocsr()
@@ -281,11 +281,15 @@ def _build_operator(mask: np.ndarray, phi: np.ndarray, boundary: str) -> _Operat
     grad.eliminate_zeros()
     div_t = grad.T.tocsr()
     lap = (div_t @ grad).tocsr()
-    inv_diag = 1.0 / lap.diagonal()
+    # a node cut off from all others (an isolated node of Ω) has a zero row: it then just
+    # follows its data term (a huge step, clipped to 0 or 1)
+    inv_diag = 1.0 / np.maximum(lap.diagonal(), 1e-12)
     colours = []
     for s in (slice(0, n_red), slice(n_red, n)):
         colours.append((lap[s], s, inv_diag[s]))
-    return _Operator(n=n, n_ring=m, perm=perm, grad=grad, div_t=div_t, colours=colours, extension=ext, ring_ijk=ring_ijk)
+    return _Operator(
+        n=n, n_ring=m, perm=perm, grad=grad, div_t=div_t, colours=colours, extension=ext, ring_ijk=ring_ijk
+    )
 
 
 # --------------------------------------------------------------------------- helpers
@@ -475,7 +479,9 @@ def _gray_codes(mask: np.ndarray, clusters: np.ndarray) -> np.ndarray:
     return best[clusters]
 
 
-def initial_labels(features: np.ndarray, regions: int, method: str = "sign", mask: np.ndarray | None = None) -> np.ndarray:
+def initial_labels(
+    features: np.ndarray, regions: int, method: str = "sign", mask: np.ndarray | None = None
+) -> np.ndarray:
     """Initial partition of the nodes (region codes as returned by the algorithms).
 
     Parameters
@@ -847,7 +853,9 @@ def _renumber(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return remap[labels].astype(np.int32), order
 
 
-def segment_eigenfunctions(dens, eig, params: SegmentationParams = SegmentationParams(), progress: Progress | None = None):
+def segment_eigenfunctions(
+    dens, eig, params: SegmentationParams = SegmentationParams(), progress: Progress | None = None
+):
     """Segment Ω by the chosen eigenfunctions and label every input point (paper §4).
 
     Parameters

@@ -11,7 +11,6 @@ The checks are the ones that say "no server error" and "conforms to the schema";
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -30,10 +29,40 @@ CHECKS = ",".join([
 MAX_EXAMPLES = int(os.environ.get("VOLSEG_SCHEMATHESIS_EXAMPLES", "25"))
 
 
-def test_openapi_contract(service, first_job, dumbbell_cloud, tmp_path: Path):
+def _schemathesis(service, tmp_path: Path, config_text: str, mode: str) -> str:
+    config = tmp_path / f"schemathesis-{mode}.toml"
+    config.write_text(config_text)
+    exe = Path(sys.executable).with_name("schemathesis")
+    cmd = [
+        str(exe), "--config-file", str(config), "--no-color", "run", f"{service.url}/openapi.json",
+        "--checks", CHECKS,
+        "--phases", "examples,coverage,fuzzing",
+        "--mode", mode,
+        "--max-examples", str(MAX_EXAMPLES),
+        "--workers", "1",
+        "--seed", "20250101",
+        "--request-timeout", "30",
+        "--generation-database", "none",
+        "--suppress-health-check", "all",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"schemathesis ({mode}) failed (rc={proc.returncode}):\n{out[-12000:]}"
+    summary = out[out.rfind("SUMMARY"):] if "SUMMARY" in out else out[-4000:]
+    assert "generated" in summary, summary
+    print(summary)
+    return summary
+
+
+def test_openapi_contract_random_ids(service, tmp_path: Path):
+    """Positive and negative data with generated ids (mostly 404/422: the error paths)."""
+    _schemathesis(service, tmp_path, "", "all")
+
+
+def test_openapi_contract_real_results(service, first_job, dumbbell_cloud, tmp_path: Path):
+    """Schema-valid requests on a finished job and its cloud: the 200 bodies, media types and headers."""
     job_id = first_job["job"]["id"]
-    config = tmp_path / "schemathesis.toml"
-    config.write_text(
+    config = (
         "[parameters]\n"
         f'"path.job_id" = "{job_id}"\n'
         f'"path.cloud_id" = "{dumbbell_cloud["id"]}"\n'
@@ -41,24 +70,7 @@ def test_openapi_contract(service, first_job, dumbbell_cloud, tmp_path: Path):
         'include-method = "DELETE"\n'
         'parameters = { "path.job_id" = "UnknownJobUnknownJob0000" }\n'
     )
-    exe = Path(sys.executable).with_name("schemathesis")
-    cmd = [
-        str(exe), "--config-file", str(config), "--no-color", "run", f"{service.url}/openapi.json",
-        "--checks", CHECKS,
-        "--phases", "examples,coverage,fuzzing",
-        "--max-examples", str(MAX_EXAMPLES),
-        "--workers", "2",
-        "--seed", "20250101",
-        "--request-timeout", "30",
-        "--generation-database", "none",
-        "--suppress-health-check", "all",
-        "--report", "json", "--report-json-path", str(tmp_path / "report.json"),
-    ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    out = proc.stdout + proc.stderr
-    summary = out[out.rfind("SUMMARY"):] if "SUMMARY" in out else out[-4000:]
-    assert proc.returncode == 0, f"schemathesis failed (rc={proc.returncode}):\n{out[-12000:]}"
-    assert "generated" in summary, summary
-    print(summary)
-    # the job the parameters point at is still there and intact
-    del json
+    _schemathesis(service, tmp_path, config, "positive")
+    import httpx
+
+    assert httpx.get(f"{service.url}/v1/jobs/{job_id}/labels").status_code == 200

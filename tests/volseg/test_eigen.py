@@ -1,0 +1,232 @@
+"""The eigen stage: radii, density, matrices and spectra against theory.
+
+Each test compares with an analytic value or an independent computation, so a wrong
+sign, a missing term or a broken basis turns it red.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.sparse as sp
+
+from volseg import shapes
+from volseg.density import density_grid
+from volseg.eigen import solve_eigenpairs
+from volseg.fem import assemble
+from volseg.params import DensityParams, EigenParams, GridParams
+from volseg.pipeline import compute_density, compute_eigen
+from volseg.radii import delaunay_radii, knn_radii
+
+
+@pytest.fixture(scope="module")
+def sphere_points():
+    return shapes.sphere(3000, seed=1)
+
+
+@pytest.fixture(scope="module")
+def sphere_eigen(sphere_points):
+    dens = compute_density(sphere_points)
+    return dens, compute_eigen(dens, EigenParams(k=10))
+
+
+# ----------------------------------------------------------------------------- radii and density
+
+
+def test_radii_measure_sampling_not_the_hollow_inside():
+    pts = shapes.fibonacci_sphere(10000)
+    spacing = np.sqrt(4 * np.pi / 10000 * 2 / np.sqrt(3))  # hexagonal spacing, ≈ 0.038
+    r = delaunay_radii(pts)
+    # the literal mean over all Delaunay neighbours gives ≈ 0.22 (the inside's edges)
+    assert 0.9 * spacing < r.mean() < 1.3 * spacing
+    assert r.max() < 2 * spacing
+    # the knn estimate agrees within 10 %
+    assert abs(knn_radii(pts).mean() / r.mean() - 1) < 0.1
+
+
+def test_density_matches_direct_gaussian_sum(sphere_points):
+    r = delaunay_radii(sphere_points)
+    b, grid, phi = density_grid(sphere_points, r)
+    rng = np.random.default_rng(0)
+    idx = rng.choice(np.flatnonzero(phi.ravel() > 1e-3), 50, replace=False)
+    x = grid.node_coordinates(idx)
+    d2 = ((x[:, None, :] - sphere_points[None]) ** 2).sum(-1)
+    direct = np.exp(-b * (d2 - r[None] ** 2)).sum(1)
+    # every term below the 1e-6 cut-off is dropped; a few dozen points reach a node
+    np.testing.assert_allclose(phi.ravel()[idx], direct, rtol=1e-9, atol=50e-6)
+    # Ω stays clear of the three outer layers (B-spline supports and the one-ring)
+    assert not (phi[:3] >= 1).any() and not (phi[-3:] >= 1).any()
+    # b r̄² = b0 d_atoms²
+    assert b * r.mean() ** 2 == pytest.approx(0.3875 * 2.0**2)
+
+
+def test_grid_options_and_limit(sphere_points):
+    r = delaunay_radii(sphere_points)
+    _, g, _ = density_grid(sphere_points, r, grid=GridParams(resolution=40))
+    assert max(g.shape) - 1 == pytest.approx(40 + 6, abs=1)
+    _, g2, _ = density_grid(sphere_points, r, grid=GridParams(spacing=0.05))
+    assert g2.spacing == 0.05
+    from volseg.errors import LimitExceeded
+
+    with pytest.raises(LimitExceeded, match="nodes"):
+        density_grid(sphere_points, r, grid=GridParams(spacing=0.001, max_nodes=10_000_000))
+
+
+# ----------------------------------------------------------------------------- matrices
+
+
+@pytest.fixture(scope="module")
+def small_system():
+    pts = shapes.sphere(600, seed=2)
+    dens = compute_density(pts)
+    return assemble(dens.phi, dens.grid, EigenParams())
+
+
+def test_matrix_properties(small_system):
+    M, C = small_system.stiffness, small_system.mass
+    assert abs(M - M.T).max() <= 1e-14 * abs(M).max()
+    assert abs(C - C.T).max() <= 1e-14 * abs(C).max()
+    one = np.ones(M.shape[0])
+    assert np.abs(M @ one).max() < 1e-10 * abs(M).max()  # constants are in the kernel
+    Md, Cd = M.toarray(), C.toarray()
+    scipy.linalg.cholesky(Cd)  # C positive definite: raises otherwise
+    ev = np.linalg.eigvalsh(Md)
+    assert ev.min() > -1e-10 * ev.max()  # M positive semi-definite
+    assert (ev < 1e-10 * ev.max()).sum() == 1  # exactly one zero mode on a connected shape
+
+
+def test_eigenvectors_are_c_orthonormal(small_system):
+    M, C = small_system.stiffness, small_system.mass
+    vals, vecs, info = solve_eigenpairs(M, C, EigenParams(k=8))
+    np.testing.assert_allclose(vecs.T @ (C @ vecs), np.eye(8), atol=1e-8)
+    np.testing.assert_allclose(vecs.T @ (M @ vecs), np.diag(vals), atol=1e-8 * vals.max())
+    # against a dense generalized solve
+    dense = scipy.linalg.eigh(M.toarray(), C.toarray(), eigvals_only=True, subset_by_index=[0, 7])
+    np.testing.assert_allclose(vals[1:], dense[1:], rtol=1e-6)
+    assert info["max_residual"] < 1e-6
+
+
+@pytest.mark.parametrize("solver", ["arpack-cholmod", "lobpcg-pardiso", "lobpcg-amg", "scipy"])
+def test_solvers_agree(small_system, solver):
+    ref, _, _ = solve_eigenpairs(small_system.stiffness, small_system.mass, EigenParams(k=6))
+    vals, _, _ = solve_eigenpairs(small_system.stiffness, small_system.mass, EigenParams(k=6, solver=solver))
+    np.testing.assert_allclose(vals[1:], ref[1:], rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- spectra
+
+
+def _sphere_checks(eig, shell):
+    v = eig.eigenvalues
+    l1, l2 = v[1:4], v[4:9]
+    assert v[0] / v[1] < 1e-3
+    assert np.ptp(l1) / l1.mean() < 0.05
+    assert np.ptp(l2) / l2.mean() < 0.06
+    assert l2.mean() / l1.mean() == pytest.approx(3.0, rel=0.05)
+    r_eff = np.sqrt(2.0 / l1.mean())
+    assert shell[0] < r_eff < shell[1]
+    # the next group (l = 3, λ ≈ 6/R²) starts at mode 9: no spurious mode among the first ten
+    assert v[9] / l1.mean() > 4.5
+    # surface modes are mostly tangential
+    assert (eig.tangential_fraction[1:] > 0.8).all()
+    return l1.mean(), l2.mean()
+
+
+def _shell(dens):
+    r = np.linalg.norm(dens.grid.node_coordinates(np.flatnonzero(dens.omega_mask.ravel())), axis=1)
+    return r.min(), r.max()
+
+
+def test_sphere_spectrum_default_grid(sphere_eigen):
+    dens, eig = sphere_eigen
+    _sphere_checks(eig, _shell(dens))
+
+
+@pytest.mark.slow
+def test_sphere_spectrum_settles_on_finer_grids(sphere_points, sphere_eigen):
+    dens0, eig0 = sphere_eigen
+    base = _sphere_checks(eig0, _shell(dens0))
+    for factor in (0.68, 0.55):  # about 2x and 4x the default nodes in Ω
+        dens = compute_density(sphere_points, grid=GridParams(spacing_factor=factor))
+        assert dens.stats["nodes_in_omega"] > 1.7 * dens0.stats["nodes_in_omega"]
+        eig = compute_eigen(dens, EigenParams(k=10))
+        fine = _sphere_checks(eig, _shell(dens))
+        np.testing.assert_allclose(fine, base, rtol=0.03)
+
+
+@pytest.mark.xfail(strict=True, reason="documented failure mode of the literal method: non-constant λ0, "
+                   "through-thickness modes flood the spectrum (docs/method.md)")
+def test_sphere_spectrum_paper_operator(sphere_points):
+    dens = compute_density(sphere_points)
+    eig = compute_eigen(dens, EigenParams(k=10, operator="paper"))
+    _sphere_checks(eig, _shell(dens))
+
+
+def test_paper_operator_has_nonconstant_first_mode(sphere_points):
+    dens = compute_density(sphere_points)
+    eig = compute_eigen(dens, EigenParams(k=4, operator="paper"))
+    assert eig.eigenvalues[0] / eig.eigenvalues[1] > 1e-3  # volseg's basis: 1e-15
+    first = eig.point_values[:, 0]
+    assert np.std(first) / abs(np.mean(first)) > 1e-3  # not constant
+
+
+def test_dumbbell_mode_one_separates_the_balls():
+    pts = shapes.dumbbell(2500, seed=3)
+    dens = compute_density(pts)
+    eig = compute_eigen(dens, EigenParams(k=4))
+    f1 = eig.point_values[:, 1]
+    side = np.sign(pts[:, 0])
+    agree = np.mean(np.sign(f1) == side)
+    assert max(agree, 1 - agree) > 0.97
+    # the constant mode really is constant at the points
+    f0 = eig.point_values[:, 0]
+    assert np.ptp(f0) < 1e-6 * abs(f0.mean())
+
+
+# ----------------------------------------------------------------------------- invariances
+
+
+@pytest.fixture(scope="module")
+def dumbbell_base():
+    pts = shapes.dumbbell(1500, seed=4)
+    eig = compute_eigen(compute_density(pts), EigenParams(k=6))
+    return pts, eig
+
+
+def _same_up_to_sign(a, b, tol):
+    for j in range(1, a.shape[1]):
+        s = np.sign(a[:, j] @ b[:, j])
+        np.testing.assert_allclose(a[:, j], s * b[:, j], atol=tol * np.abs(a[:, j]).max())
+
+
+def test_translation_and_permutation_invariance(dumbbell_base):
+    pts, eig = dumbbell_base
+    perm = np.random.default_rng(5).permutation(len(pts))
+    moved = pts[perm] + np.array([10.3, -4.7, 2.2])
+    eig2 = compute_eigen(compute_density(moved), EigenParams(k=6))
+    np.testing.assert_allclose(eig2.eigenvalues[1:], eig.eigenvalues[1:], rtol=1e-6)
+    _same_up_to_sign(eig.point_values[perm], eig2.point_values, 1e-5)
+
+
+def test_grid_rotation_invariance(dumbbell_base):
+    pts, eig = dumbbell_base
+    rot = pts[:, [1, 0, 2]] * np.array([-1.0, 1.0, 1.0])  # 90° about z
+    eig2 = compute_eigen(compute_density(rot), EigenParams(k=6))
+    np.testing.assert_allclose(eig2.eigenvalues[1:], eig.eigenvalues[1:], rtol=1e-6)
+    _same_up_to_sign(eig.point_values, eig2.point_values, 1e-5)
+
+
+def test_uniform_scaling_scales_spectrum(dumbbell_base):
+    pts, eig = dumbbell_base
+    s = 3.7
+    eig2 = compute_eigen(compute_density(pts * s), EigenParams(k=6))
+    np.testing.assert_allclose(eig2.eigenvalues[1:] * s**2, eig.eigenvalues[1:], rtol=1e-6)
+
+
+def test_explicit_b_changes_the_shape(dumbbell_base):
+    pts, _ = dumbbell_base
+    thick = compute_density(pts, DensityParams(b=100.0))
+    thin = compute_density(pts, DensityParams(b=400.0))
+    assert thick.stats["nodes_in_omega"] > thin.stats["nodes_in_omega"]
+    assert thick.b == 100.0

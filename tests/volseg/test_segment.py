@@ -1,0 +1,565 @@
+"""Tests of the segmentation stage (volseg.segment): Algorithms 1 and 2 of Li et al. 2019.
+
+Most tests run on synthetic grids: Ω is a shell |sdf| ≤ t around an analytic surface
+(a dumbbell, four balls in a row, a sphere), φ = 1 + (t − |sdf|)/t has its level set 1
+on ∂Ω and grows into Ω, and the features are analytic functions that behave like the
+first eigenfunctions.  The full-pipeline tests at the end run only when the eigen stage
+(volseg.fem, volseg.eigen) is importable and works.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from volseg import segment as S
+from volseg.errors import InputError
+from volseg.grid import Grid
+from volseg.params import SegmentationParams
+from volseg.pipeline import DensityResult, EigenResult, SegmentationResult
+
+# --------------------------------------------------------------------------- synthetic shapes
+
+
+def _chain_sdf(x: np.ndarray, count: int, radius=1.0, gap=1.0, neck=0.25) -> np.ndarray:
+    """Signed distance (exact outside the union up to the min) of ``count`` balls on x joined by a bar."""
+    step = 2 * radius + gap
+    first = -0.5 * step * (count - 1)
+    d = None
+    for j in range(count):
+        e = np.linalg.norm(x - np.array([first + j * step, 0.0, 0.0]), axis=-1) - radius
+        d = e if d is None else np.minimum(d, e)
+    q = np.abs(x[..., 0]) + first  # half length of the bar is -first
+    r = np.hypot(x[..., 1], x[..., 2]) - neck
+    bar = np.hypot(np.maximum(q, 0), np.maximum(r, 0)) + np.minimum(np.maximum(q, r), 0)
+    return np.minimum(d, bar)
+
+
+def _grid_for(half_extent, h, offset=(0.0137, 0.0071, 0.0043)):
+    axes = [np.arange(-e, e + h, h) + o for e, o in zip(half_extent, offset)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    origin = tuple(float(a[0]) for a in axes)
+    return x, Grid(origin, float(h), tuple(int(len(a)) for a in axes))
+
+
+def chain_shell(count=2, h=0.08, t=0.15):
+    """Shell of thickness 2t around ``count`` balls in a row: (node coordinates, φ, mask, grid, sdf)."""
+    half = (0.5 * 3.0 * (count - 1) + 1.0 + 2 * t + 2 * h, 1.0 + 2 * t + 2 * h, 1.0 + 2 * t + 2 * h)
+    x, grid = _grid_for(half, h)
+    sdf = _chain_sdf(x, count)
+    phi = 1.0 + (t - np.abs(sdf)) / t
+    return x, phi, phi >= 1.0, grid, sdf
+
+
+def sphere_shell(h=0.08, radius=1.0, t=0.3):
+    half = (radius + t + 2 * h,) * 3
+    x, grid = _grid_for(half, h, offset=(0.0137, 0.0071, 0.0243))
+    r = np.linalg.norm(x, axis=-1)
+    phi = 1.0 + (t - np.abs(r - radius)) / t
+    return x, phi, phi >= 1.0, grid
+
+
+def matched_accuracy(labels: np.ndarray, truth: np.ndarray) -> float:
+    """Fraction of agreement after the best one-to-one matching of label values."""
+    k = int(max(labels.max(), truth.max())) + 1
+    best = 0.0
+    for perm in itertools.permutations(range(k)):
+        best = max(best, float(np.mean(np.asarray(perm)[labels] == truth)))
+    return best
+
+
+def boundary_nodes(mask: np.ndarray) -> np.ndarray:
+    """(n_omega,) bool: nodes of Ω with a 6-neighbour outside Ω."""
+    from scipy import ndimage
+
+    return (mask & ~ndimage.binary_erosion(mask, border_value=0))[mask]
+
+
+@pytest.fixture(scope="module")
+def dumbbell_shell():
+    x, phi, mask, grid, sdf = chain_shell(2, h=0.08)
+    return x[mask], phi, mask, grid, sdf
+
+
+@pytest.fixture(scope="module")
+def four_ball_shell():
+    x, phi, mask, grid, sdf = chain_shell(4, h=0.1)
+    return x[mask], phi, mask, grid, sdf
+
+
+def _ball_index(p: np.ndarray, count: int) -> np.ndarray:
+    first = -0.5 * 3.0 * (count - 1)
+    return np.clip(np.rint((p[:, 0] - first) / 3.0).astype(int), 0, count - 1)
+
+
+# --------------------------------------------------------------------------- two regions
+
+
+def test_two_regions_split_the_balls_despite_noise(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    rng = np.random.default_rng(0)
+    f = np.tanh(p[:, 0] / 0.3) + 0.8 * rng.standard_normal(len(p))
+    truth = (p[:, 0] < 0).astype(int)
+    # start far from the answer: region 1 is a cap of the left ball only
+    init = (p[:, 0] >= -1.0).astype(int)
+    labels, psi, hist = S.split_bregman_two_phase(f, mask, phi, init_labels=init, return_history=True)
+    acc = matched_accuracy(labels, truth)
+    thresholded = matched_accuracy((f < 0).astype(int), truth)
+    assert acc >= 0.97, (acc, hist["iterations"], hist["stop_reason"])
+    # the area term is what cleans the noise: thresholding F alone is far worse
+    assert thresholded < 0.92
+    assert acc - thresholded > 0.05
+    assert psi.shape == (len(p),) and psi.min() >= 0.0 and psi.max() <= 1.0
+    assert np.array_equal(labels, (psi < 0.5).astype(int))
+
+
+def test_two_regions_default_init_is_sign_of_first_feature(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    f = np.tanh(p[:, 0] / 0.3)
+    labels, _ = S.split_bregman_two_phase(f, mask, phi)
+    # region 1 (label 0) = {ψ ≥ ½} starts where f ≥ 0 and stays there
+    assert np.mean(labels == (p[:, 0] < 0)) >= 0.99
+
+
+def test_two_regions_energy_decreases(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    rng = np.random.default_rng(1)
+    f = np.tanh(p[:, 0] / 0.3) + 0.5 * rng.standard_normal(len(p))
+    _, _, hist = S.split_bregman_two_phase(f, mask, phi, return_history=True)
+    e = hist["energies"]
+    assert e.shape == (hist["iterations"],) and hist["iterations"] >= 5
+    assert np.all(np.isfinite(e))
+    assert np.all(np.diff(e) <= 1e-9 * abs(e[0])), np.diff(e).max()
+    assert e[-1] < 0.95 * e[0]
+
+
+def test_energy_matches_its_definition(dumbbell_shell):
+    """History energy = Σ λ1‖F−c1‖²ψ + λ2‖F−c2‖²(1−ψ) + Σ‖∇ψ‖ with forward differences."""
+    p, phi, mask, _, _ = dumbbell_shell
+    f = p[:, 0] / np.sqrt(np.mean(p[:, 0] ** 2))  # already unit RMS
+    w = (1.0, 2.0)
+    labels, psi, hist = S.split_bregman_two_phase(f, mask, phi, weights=w, max_iter=7, return_history=True)
+    c = hist["means"][:, 0]
+    assert c[0] == pytest.approx(f[labels == 0].mean()) and c[1] == pytest.approx(f[labels == 1].mean())
+    op = S._build_operator(mask, phi, "neumann")
+    grad = (op.grad @ psi[op.perm]).reshape(3, -1)
+    tv = np.sqrt((grad**2).sum(axis=0)).sum()
+    data = np.sum(w[0] * (f - c[0]) ** 2 * psi + w[1] * (f - c[1]) ** 2 * (1 - psi))
+    assert hist["energies"][-1] == pytest.approx(data + tv, rel=1e-10)
+
+
+def test_stop_on_tolerance(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    rng = np.random.default_rng(2)
+    f = np.tanh(p[:, 0] / 0.3) + 0.5 * rng.standard_normal(len(p))
+    _, _, loose = S.split_bregman_two_phase(f, mask, phi, tol=1e-2, stable_iter=1000, return_history=True)
+    _, _, tight = S.split_bregman_two_phase(
+        f, mask, phi, tol=1e-6, stable_iter=1000, max_iter=200, return_history=True
+    )
+    assert loose["stop_reason"] == "tol"
+    assert loose["iterations"] < tight["iterations"]
+    ch = loose["changes"]
+    assert ch[-1] <= 1e-2 and np.all(ch[:-1] > 1e-2)
+    assert len(loose["energies"]) == loose["iterations"] == len(ch)
+
+
+def test_stop_on_stable_labels_and_max_iter(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    f = np.tanh(p[:, 0] / 0.3)
+    _, _, st = S.split_bregman_two_phase(f, mask, phi, tol=1e-14, stable_iter=4, return_history=True)
+    assert st["stop_reason"] == "stable_labels"
+    assert np.all(st["label_changes"][-4:] == 0)
+    _, _, mx = S.split_bregman_two_phase(f, mask, phi, tol=1e-14, stable_iter=1000, max_iter=3, return_history=True)
+    assert mx["stop_reason"] == "max_iter" and mx["iterations"] == 3 and len(mx["energies"]) == 3
+
+
+def test_rescaling_features_does_not_change_the_result(dumbbell_shell):
+    """F is normalised to unit RMS per mode, so μ, λ and tol mean the same on every input."""
+    p, phi, mask, _, _ = dumbbell_shell
+    rng = np.random.default_rng(3)
+    f = np.stack([np.tanh(p[:, 0] / 0.3), p[:, 1]], axis=1) + 0.3 * rng.standard_normal((len(p), 2))
+    a, psi_a, ha = S.split_bregman_two_phase(f, mask, phi, return_history=True)
+    b, psi_b, hb = S.split_bregman_two_phase(f * np.array([1e-3, 250.0]), mask, phi, return_history=True)
+    assert np.array_equal(a, b)
+    assert ha["iterations"] == hb["iterations"]
+    np.testing.assert_allclose(psi_a, psi_b, atol=1e-9)
+
+
+def test_grid_shift_gives_the_same_partition(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    rng = np.random.default_rng(4)
+    f = np.tanh(p[:, 0] / 0.3) + 0.5 * rng.standard_normal(len(p))
+    a, _ = S.split_bregman_two_phase(f, mask, phi)
+    pad = ((3, 1), (1, 4), (2, 0))  # shift by an odd number of nodes: red and black swap names
+    b, _ = S.split_bregman_two_phase(f, np.pad(mask, pad), np.pad(phi, pad, mode="edge"))
+    assert np.array_equal(a, b)
+
+
+# --------------------------------------------------------------------------- four regions
+
+
+@pytest.mark.parametrize("init", ["sign", "kmeans"])
+def test_four_regions_from_two_features(four_ball_shell, init):
+    p, phi, mask, _, _ = four_ball_shell
+    rng = np.random.default_rng(5)
+    f = np.stack([np.tanh(p[:, 0] / 0.5), np.tanh((np.abs(p[:, 0]) - 3.0) / 0.5)], axis=1)
+    f += 0.5 * rng.standard_normal(f.shape)
+    truth = _ball_index(p, 4)
+    init_labels = S.initial_labels(f, 4, init, mask)
+    labels, psi, hist = S.split_bregman_four_phase(f, mask, phi, init_labels=init_labels, return_history=True)
+    acc = matched_accuracy(labels, truth)
+    assert acc >= 0.95, (acc, hist["iterations"], hist["stop_reason"])
+    assert acc > matched_accuracy(init_labels, truth) + 0.03  # the iteration did the work
+    assert psi.shape == (2, len(p))
+    assert np.array_equal(labels, 2 * (psi[0] < 0.5) + (psi[1] < 0.5))
+    e = hist["energies"]
+    assert np.all(np.diff(e) <= 1e-9 * abs(e[0])) and e[-1] < e[0]
+
+
+def test_four_regions_one_feature_uses_its_halves(four_ball_shell):
+    p, phi, mask, _, _ = four_ball_shell
+    f = p[:, 0] / 4.5
+    truth = _ball_index(p, 4)
+    init = S.initial_labels(f, 4, "sign")
+    # quartile-like split in Gray order along f: neighbouring parts differ in one level set
+    codes = [np.bincount(init[truth == j], minlength=4).argmax() for j in range(4)]
+    assert len(set(codes)) == 4
+    assert all(bin(a ^ b).count("1") == 1 for a, b in zip(codes, codes[1:]))
+    labels, _ = S.split_bregman_four_phase(f, mask, phi)
+    assert matched_accuracy(labels, truth) >= 0.9
+
+
+def test_kmeans_init_gives_neighbours_codes_one_bit_apart(four_ball_shell):
+    p, phi, mask, _, _ = four_ball_shell
+    f = np.stack([p[:, 0], np.abs(p[:, 0])], axis=1)
+    init = S.initial_labels(f, 4, "kmeans", mask)
+    truth = _ball_index(p, 4)
+    codes = [np.bincount(init[truth == j], minlength=4).argmax() for j in range(4)]
+    assert len(set(codes)) == 4
+    assert all(bin(a ^ b).count("1") == 1 for a, b in zip(codes, codes[1:]))
+    again = S.initial_labels(f, 4, "kmeans", mask)
+    assert np.array_equal(init, again)  # deterministic
+
+
+def test_empty_region_stays_empty(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    f = np.tanh(p[:, 0] / 0.3)
+    init = np.where(p[:, 0] < 0, 0, 3)
+    labels, _, hist = S.split_bregman_four_phase(f, mask, phi, init_labels=init, return_history=True)
+    assert set(np.unique(labels)) <= {0, 1, 2, 3}
+    assert np.all(np.isfinite(hist["energies"]))
+    assert matched_accuracy(np.unique(labels, return_inverse=True)[1].ravel(), (p[:, 0] >= 0).astype(int)) >= 0.98
+
+
+# --------------------------------------------------------------------------- boundary condition
+
+
+def _extension_errors(h):
+    """Max and RMS error on the ring of E ψ and of the neighbour mean p⁽⁰⁾, ψ = f(direction)."""
+    x, phi, mask, grid = sphere_shell(h=h)
+    op = S._build_operator(mask, phi, "neumann")
+
+    def f(q):
+        r = np.linalg.norm(q, axis=1)
+        return q[:, 2] / r + 0.5 * q[:, 0] / r
+
+    nodes = x[mask][op.perm]
+    ring_xyz = np.asarray(grid.origin) + grid.spacing * op.ring_ijk
+    exact = f(ring_xyz)
+    ext = op.extension @ f(nodes)
+    # p0: mean of the 6-neighbours in Ω
+    full = np.full(mask.shape, np.nan)
+    full[mask] = f(x[mask])
+    padded = np.pad(full, 1, constant_values=np.nan)
+    q = op.ring_ijk + 1
+    steps = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+    nbr = np.stack([padded[q[:, 0] + a, q[:, 1] + b, q[:, 2] + c] for a, b, c in steps], axis=1)
+    p0 = np.nanmean(nbr, axis=1)
+    rms = lambda v: float(np.sqrt(np.mean(v**2)))  # noqa: E731
+    return np.abs(ext - exact).max(), rms(ext - exact), np.abs(p0 - exact).max(), rms(p0 - exact), op.extension
+
+
+def test_extension_reproduces_functions_constant_along_the_normal():
+    """E ψ on the ring is consistent with ∂ψ/∂n = 0: exact to first order, error O(h²) here.
+
+    ψ = a function of the direction only is constant along the normals of a spherical
+    shell, so the Neumann extension must give its values on the ring.  The mean of the
+    neighbours in Ω (the paper's starting value p⁽⁰⁾) is off by O(h |∇ψ|).
+    """
+    max_c, rms_c, max_p0, rms_p0, e = _extension_errors(0.1)
+    assert max_c < 0.02
+    assert rms_c < 0.2 * rms_p0 and max_c < 0.2 * max_p0
+    max_f, rms_f, _, _, _ = _extension_errors(0.05)
+    assert max_f < max_c / 2.5 and rms_f < rms_c / 2.5  # better than first order
+    assert np.all(e.data >= 0)
+    np.testing.assert_allclose(np.asarray(e.sum(axis=1)).ravel(), 1.0, atol=1e-12)
+
+
+def test_neumann_boundary_keeps_the_cut_perpendicular_to_the_shell():
+    """On a spherical shell cut by F = z the answer is the equatorial plane, which meets
+    ∂Ω at right angles.  With the Neumann extension the cut stays there across the whole
+    thickness.  With ψ = 0 on the ring ('none') region 1 = {ψ ≥ ½} pays for its contact
+    with ∂Ω, so the cut is pushed into region 1 and region 2 creeps along the surfaces.
+    """
+    x, phi, mask, _ = sphere_shell(h=0.08)
+    p = x[mask]
+    truth = (p[:, 2] < 0).astype(int)
+    bnd = boundary_nodes(mask)
+    wrong = {}
+    for boundary in ("neumann", "none"):
+        labels, _ = S.split_bregman_two_phase(p[:, 2], mask, phi, boundary=boundary)
+        wrong[boundary] = labels != truth
+    assert wrong["neumann"].sum() <= 5
+    assert wrong["none"].sum() >= 50
+    assert (wrong["none"] & bnd).sum() >= 50
+    # one-sided: only region 1 loses nodes, and only near the cut
+    assert np.all(truth[wrong["none"]] == 0)
+    assert np.abs(p[wrong["none"], 2]).max() < 0.4
+
+
+def test_neumann_boundary_with_a_tilted_start():
+    """From a wrong, tilted initial cut the contour must turn until it meets ∂Ω at right
+    angles; 'none' ends with many more boundary nodes on the wrong side."""
+    x, phi, mask, _ = sphere_shell(h=0.08)
+    p = x[mask]
+    f = np.tanh(p[:, 2] / 0.3)
+    init = (p[:, 2] + 0.4 * p[:, 0] < 0).astype(int)
+    bnd = boundary_nodes(mask)
+    truth = (p[:, 2] < 0).astype(int)
+    wrong = {}
+    for boundary in ("neumann", "none"):
+        labels, _ = S.split_bregman_two_phase(f, mask, phi, boundary=boundary, init_labels=init, tol=1e-5)
+        wrong[boundary] = int(((labels != truth) & bnd).sum())
+    assert wrong["neumann"] * 3 < wrong["none"], wrong
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def test_input_validation(dumbbell_shell):
+    p, phi, mask, _, _ = dumbbell_shell
+    f = p[:, 0]
+    with pytest.raises(ValueError, match="rows"):
+        S.split_bregman_two_phase(f[:-1], mask, phi)
+    with pytest.raises(ValueError, match="phi"):
+        S.split_bregman_two_phase(f, mask, phi[:-1])
+    with pytest.raises(ValueError, match="init_labels"):
+        S.split_bregman_two_phase(f, mask, phi, init_labels=np.full(len(f), 2))
+    with pytest.raises(ValueError, match="boundary"):
+        S.split_bregman_two_phase(f, mask, phi, boundary="dirichlet")
+    with pytest.raises(ValueError, match="weights"):
+        S.split_bregman_four_phase(f, mask, phi, weights=(1, 1))
+    with pytest.raises(ValueError, match="NaN"):
+        S.split_bregman_two_phase(np.where(f > 0, np.nan, f), mask, phi)
+
+
+def test_renumber_largest_first_and_drops_empty():
+    labels, order = S._renumber(np.array([3, 3, 0, 3, 0, 1]))
+    assert labels.tolist() == [0, 0, 1, 0, 1, 2]
+    assert order.tolist() == [3, 0, 1]
+
+
+# --------------------------------------------------------------------------- the pipeline stage
+
+
+def _synthetic_stage_inputs(shell, features, shift=(0.0, 0.0, 0.0), point_order=None):
+    """DensityResult/EigenResult around analytic features (no eigen stage needed)."""
+    p, phi, mask, grid, sdf = shell
+    shift = np.asarray(shift, dtype=np.float64)
+    grid = Grid(tuple(np.asarray(grid.origin) + shift), grid.spacing, grid.shape)
+    omega_index = np.flatnonzero(mask.ravel())
+    # input points: nodes close to the surface, jittered below the spacing, with duplicates
+    near = np.flatnonzero(np.abs(sdf[mask]) < 0.6 * grid.spacing)
+    rng = np.random.default_rng(7)
+    pts = p[near] + shift + 0.3 * grid.spacing * rng.uniform(-1, 1, (len(near), 3))
+    inverse = np.concatenate([np.arange(len(pts)), np.arange(0, len(pts), 7)])
+    if point_order is not None:
+        inverse = inverse[point_order(len(inverse))]
+    dens = DensityResult(pts, inverse, np.full(len(pts), grid.spacing), 1.0, grid, phi)
+    values = np.column_stack([np.ones(len(p))] + list(features))
+    k = values.shape[1]
+    eig = EigenResult(
+        eigenvalues=np.arange(k, dtype=np.float64),
+        bspline_index=omega_index,
+        bspline_coefficients=values,
+        omega_index=omega_index,
+        node_values=values * 0.01,  # eigenfunctions are small (FᵀCF = I): normalisation must undo it
+        point_values=np.zeros((len(inverse), k)),
+        tangential_fraction=np.full(k, np.nan),
+        grid=grid,
+    )
+    return dens, eig
+
+
+def test_segment_eigenfunctions_result(dumbbell_shell):
+    p = dumbbell_shell[0]
+    rng = np.random.default_rng(8)
+    f1 = np.tanh(p[:, 0] / 0.3) + 0.3 * rng.standard_normal(len(p))
+    f2 = p[:, 1]
+    dens, eig = _synthetic_stage_inputs(dumbbell_shell, [f2, f1])
+    calls = []
+    res = S.segment_eigenfunctions(
+        dens, eig, SegmentationParams(regions=2, modes=[2]), progress=lambda fr, msg: calls.append(fr)
+    )
+    assert isinstance(res, SegmentationResult)
+    n_input = dens.inverse.shape[0]
+    assert res.labels.shape == (n_input,) and res.labels.dtype == np.int32
+    assert res.node_labels.shape == (len(p),)
+    assert res.modes == [2]
+    assert res.stop_reason in ("tol", "stable_labels", "max_iter")
+    assert res.energies.shape == (res.iterations,)
+    assert [r["label"] for r in res.regions] == [0, 1]
+    assert sum(r["points"] for r in res.regions) == n_input
+    assert sum(r["nodes"] for r in res.regions) == len(p)
+    assert res.regions[0]["nodes"] >= res.regions[1]["nodes"]
+    # mean_F is the mean of the unit-RMS mode: about ±1 on the two balls
+    means = sorted(r["mean_F"][0] for r in res.regions)
+    assert means[0] < -0.8 and means[1] > 0.8
+    assert res.stats["seconds"] > 0 and res.stats["nodes"] == len(p)
+    # points take their nearest node's label; the balls are split
+    pts = dens.points[dens.inverse]
+    assert matched_accuracy(res.labels, (pts[:, 0] > 0).astype(int)) >= 0.98
+    assert calls and calls[-1] == 1.0 and all(0 <= c <= 1 for c in calls)
+    assert all(a <= b for a, b in zip(calls, calls[1:]))
+    # round trip through the artifact format
+    again = SegmentationResult.from_arrays(*res.to_arrays())
+    assert np.array_equal(again.labels, res.labels) and again.regions == res.regions
+
+
+def test_segment_eigenfunctions_permutation_and_translation(dumbbell_shell):
+    p = dumbbell_shell[0]
+    rng = np.random.default_rng(9)
+    f1 = np.tanh(p[:, 0] / 0.3) + 0.3 * rng.standard_normal(len(p))
+    params = SegmentationParams(regions=2)
+    dens, eig = _synthetic_stage_inputs(dumbbell_shell, [f1])
+    base = S.segment_eigenfunctions(dens, eig, params)
+    perm = np.random.default_rng(10).permutation(dens.inverse.shape[0])
+    dens_p, eig_p = _synthetic_stage_inputs(dumbbell_shell, [f1], point_order=lambda n: perm)
+    permuted = S.segment_eigenfunctions(dens_p, eig_p, params)
+    assert np.array_equal(permuted.labels, base.labels[perm])
+    dens_t, eig_t = _synthetic_stage_inputs(dumbbell_shell, [f1], shift=(12.5, -3.25, 100.0))
+    moved = S.segment_eigenfunctions(dens_t, eig_t, params)
+    assert np.array_equal(moved.labels, base.labels)
+    assert np.array_equal(moved.node_labels, base.node_labels)
+
+
+def test_segment_eigenfunctions_four_regions_kmeans(four_ball_shell):
+    p = four_ball_shell[0]
+    rng = np.random.default_rng(11)
+    f = [np.tanh(p[:, 0] / 0.5) + 0.3 * rng.standard_normal(len(p)),
+         np.tanh((np.abs(p[:, 0]) - 3.0) / 0.5) + 0.3 * rng.standard_normal(len(p))]
+    dens, eig = _synthetic_stage_inputs(four_ball_shell, f)
+    res = S.segment_eigenfunctions(dens, eig, SegmentationParams(regions=4, init="kmeans"))
+    pts = dens.points[dens.inverse]
+    assert len(res.regions) == 4
+    assert [r["nodes"] for r in res.regions] == sorted((r["nodes"] for r in res.regions), reverse=True)
+    assert matched_accuracy(res.labels, _ball_index(pts, 4)) >= 0.95
+
+
+def test_segment_eigenfunctions_rejects_missing_modes(dumbbell_shell):
+    p = dumbbell_shell[0]
+    dens, eig = _synthetic_stage_inputs(dumbbell_shell, [p[:, 0]])
+    with pytest.raises(InputError, match="modes"):
+        S.segment_eigenfunctions(dens, eig, SegmentationParams(regions=2, modes=[2]))
+
+
+# --------------------------------------------------------------------------- full pipeline
+
+
+def _eigen_or_skip(dens, k):
+    pytest.importorskip("volseg.fem")
+    pytest.importorskip("volseg.eigen")
+    from volseg.params import EigenParams
+    from volseg.pipeline import compute_eigen
+
+    try:
+        return compute_eigen(dens, EigenParams(k=k))
+    except (ImportError, NotImplementedError) as exc:  # the eigen stage is not there yet
+        pytest.skip(f"eigen stage not usable: {exc!r}")
+
+
+@pytest.fixture(scope="module")
+def dumbbell_pipeline():
+    pytest.importorskip("volseg.fem")
+    from volseg import shapes
+    from volseg.pipeline import compute_density
+
+    pts = shapes.dumbbell(3000)
+    dens = compute_density(pts)
+    return pts, dens, _eigen_or_skip(dens, 6)
+
+
+@pytest.fixture(scope="module")
+def four_balls_pipeline():
+    pytest.importorskip("volseg.fem")
+    from volseg import shapes
+    from volseg.pipeline import compute_density
+
+    pts = shapes.balls_in_a_row(n=4000, count=4)
+    dens = compute_density(pts)
+    return pts, dens, _eigen_or_skip(dens, 6)
+
+
+def test_pipeline_dumbbell_two_regions(dumbbell_pipeline):
+    from volseg.pipeline import compute_segmentation
+
+    pts, dens, eig = dumbbell_pipeline
+    res = compute_segmentation(dens, eig, SegmentationParams(regions=2, modes=[1]))
+    assert res.labels.shape == (len(pts),)
+    assert len(res.regions) == 2
+    assert matched_accuracy(res.labels, (pts[:, 0] > 0).astype(int)) >= 0.95
+    assert res.stats["seconds"] < 5
+
+
+def test_pipeline_dumbbell_kmeans_agrees(dumbbell_pipeline):
+    from volseg.pipeline import compute_segmentation
+
+    pts, dens, eig = dumbbell_pipeline
+    a = compute_segmentation(dens, eig, SegmentationParams(regions=2, modes=[1], init="sign"))
+    b = compute_segmentation(dens, eig, SegmentationParams(regions=2, modes=[1], init="kmeans"))
+    assert matched_accuracy(a.labels, b.labels) >= 0.99
+
+
+def test_pipeline_four_balls_four_regions(four_balls_pipeline):
+    from volseg import shapes
+    from volseg.pipeline import compute_segmentation
+
+    pts, dens, eig = four_balls_pipeline
+    res = compute_segmentation(dens, eig, SegmentationParams(regions=4, modes=[1, 2]))
+    assert len(res.regions) == 4
+    assert matched_accuracy(res.labels, shapes.ball_of(pts, 4)) >= 0.90
+
+
+def test_pipeline_permuted_input_gives_permuted_labels(dumbbell_pipeline):
+    """Permuting the cloud permutes the labels (checked on the stage with a permuted map)."""
+    from volseg.pipeline import compute_segmentation
+
+    pts, dens, eig = dumbbell_pipeline
+    perm = np.random.default_rng(12).permutation(len(pts))
+    dens_p = DensityResult(dens.points, dens.inverse[perm], dens.radii, dens.b, dens.grid, dens.phi)
+    base = compute_segmentation(dens, eig, SegmentationParams(regions=2))
+    permuted = compute_segmentation(dens_p, eig, SegmentationParams(regions=2))
+    assert np.array_equal(permuted.labels, base.labels[perm])
+
+
+def test_isolated_nodes_and_tiny_components(dumbbell_shell):
+    """Ω may contain stray single nodes (a zero row of the Laplacian): no NaN, data decides."""
+    p, phi, mask, _, _ = dumbbell_shell
+    mask2 = mask.copy()
+    phi2 = phi.copy()
+    i, j, k = 1, 1, 1  # a corner far from the shell
+    assert not mask[i, j, k]
+    mask2[i, j, k] = True
+    phi2[i, j, k] = 1.5
+    full = np.zeros(mask.shape)
+    full[mask] = np.tanh(p[:, 0] / 0.3)
+    full[i, j, k] = -5.0  # clearly in the region of negative f
+    f = full[mask2]
+    labels, psi, hist = S.split_bregman_two_phase(f, mask2, phi2, return_history=True)
+    assert np.all(np.isfinite(psi)) and np.all(np.isfinite(hist["energies"]))
+    lab_full = np.full(mask.shape, -1)
+    lab_full[mask2] = labels
+    assert lab_full[i, j, k] == 1  # ψ = 0: region 2 (f < 0)
+    assert matched_accuracy(lab_full[mask], (p[:, 0] < 0).astype(int)) >= 0.99

@@ -1,0 +1,61 @@
+"""Fixtures of the worker tests: a real Redis (VOLSEG_REDIS_URL, else the embedded one) and a
+real ``volseg worker`` process with two pool processes; jobs are submitted through the same
+code the API uses (``service.api.enqueue``), without HTTP."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def _load_live():
+    name = "volseg_test_live"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "live.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+live = _load_live()
+
+
+@pytest.fixture(scope="session")
+def broker_url(tmp_path_factory):
+    url = live.external_redis_url()
+    if url:
+        yield url
+        return
+    from service.embedded import EmbeddedRedis
+
+    emb = EmbeddedRedis(tmp_path_factory.mktemp("redis")).start()
+    yield emb.url
+    emb.stop()
+
+
+@pytest.fixture(scope="session")
+def worker(tmp_path_factory, broker_url):
+    w = live.LiveWorker(tmp_path_factory.mktemp("worker"), broker_url, concurrency=2).start()
+    yield w
+    rc = w.stop()
+    assert rc == 0, f"volseg worker did not stop cleanly (rc={rc}):\n{w.log_tail()}"
+
+
+@pytest.fixture(scope="session")
+def services(worker):
+    """The API's Services (store, job records, Celery client) for the worker's Redis and store."""
+    from service.api import Services
+    from service.jobs import JobStore, redis_client
+    from service.settings import Settings
+    from service.store import ArtifactStore
+    from worker.celery_app import make_celery
+
+    env = worker.env
+    s = Settings(redis_url=env["VOLSEG_REDIS_URL"], store=env["VOLSEG_STORE"], key_prefix=env["VOLSEG_KEY_PREFIX"])
+    r = redis_client(s.redis_url)
+    return Services(settings=s, store=ArtifactStore(s.store_path), jobs=JobStore(r, s.key_prefix, s.job_ttl),
+                    redis=r, celery=make_celery(s))
