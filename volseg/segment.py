@@ -14,6 +14,8 @@ split_bregman_two_phase
     Algorithm 1 on given features, mask and φ.
 split_bregman_four_phase
     Algorithm 2 on given features, mask and φ.
+initial_labels
+    The initial partition: signs of the modes or k-means of F.
 segment_eigenfunctions
     The pipeline's segmentation stage: modes → features → algorithm → labels of
     the grid nodes and of the input points (``SegmentationResult``).
