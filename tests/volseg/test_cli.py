@@ -1,0 +1,68 @@
+"""The command line end to end: `volseg eigen` and `volseg segment` on the repo's sample."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import plyfile
+
+from volseg.io import read_cloud
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE = REPO / "samples" / "dumbbell.ply"
+
+
+def _volseg(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "volseg.cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_eigen_then_segment_reusing_it(tmp_path):
+    out = tmp_path / "eig"
+    r = _volseg("eigen", str(SAMPLE), "-o", str(out), "--k", "6")
+    assert r.returncode == 0, r.stderr
+    assert "nodes in Ω" in r.stdout and "eigensolve" in r.stdout  # the one-line summary
+    doc = json.loads((out / "eigenvalues.json").read_text())
+    vals = np.array(doc["eigenvalues"])
+    assert len(vals) == 6 and np.all(np.diff(vals) >= 0) and abs(vals[0]) < 1e-8 * vals[1]
+    assert set(doc["grid"]) == {"shape", "spacing", "origin"} and doc["nodes_in_omega"] == doc["unknowns"]
+    pv = np.load(out / "point_values.npy")
+    n = read_cloud(SAMPLE).points.shape[0]
+    assert pv.shape == (n, 6)
+    vol = np.load(out / "volumes.npy")
+    assert vol.shape == (6, *doc["grid"]["shape"])
+    assert np.count_nonzero(np.isfinite(vol[1])) == doc["nodes_in_omega"]
+
+    ply = tmp_path / "seg.ply"
+    labels = tmp_path / "labels.csv"
+    r = _volseg("segment", str(SAMPLE), "-o", str(ply), "--labels", str(labels), "--eigen-dir", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "2 regions" in r.stdout and "(reused)" in r.stdout
+    v = plyfile.PlyData.read(str(ply))["vertex"].data
+    pts = read_cloud(SAMPLE).points
+    np.testing.assert_allclose(np.c_[v["x"], v["y"], v["z"]], pts)
+    side = (pts[:, 0] > 0).astype(int)
+    agree = np.mean(v["label"] == side)
+    assert max(agree, 1 - agree) > 0.95
+    rows = labels.read_text().splitlines()
+    assert rows[0] == "index,label" and len(rows) == n + 1
+    assert [int(x.split(",")[1]) for x in rows[1:]] == list(v["label"])
+
+
+def test_bad_input_exits_2_with_a_message(tmp_path):
+    bad = tmp_path / "bad.xyz"
+    bad.write_text("1 2 3\n4 5 nan\n" + "0 0 0\n" * 20)
+    r = _volseg("segment", str(bad), "-o", str(tmp_path / "x.ply"))
+    assert r.returncode == 2
+    assert "error" in r.stderr.lower() and ("nan" in r.stderr.lower() or "finite" in r.stderr.lower())
+
+
+def test_help_lists_every_option_with_default():
+    r = _volseg("segment", "--help")
+    assert r.returncode == 0
+    for opt in ("--regions", "--modes", "--mu", "--k", "--operator", "--normal-weight", "--resolution", "--solver"):
+        assert opt in r.stdout
+    assert "default" in r.stdout
