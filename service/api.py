@@ -407,7 +407,7 @@ _JOB_BODY = {
                 "properties": {
                     "cloud": {"type": "string", "format": "binary", "description": "The cloud file."},
                     "spec": {"type": "string", "description": "The spec as JSON text (default: all defaults).",
-                             "example": '{"grid": {"resolution": 24}, "segmentation": {"regions": 2}}'},
+                             "example": '{"grid": {"spacing_factor": 1.5}, "segmentation": {"regions": 2}}'},
                 },
             }
         },
@@ -437,6 +437,10 @@ async def submit_job(request: Request, svc: Svc):
         cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename)
         cloud_id = cloud["id"]
     elif media == "application/json" or media.endswith("+json") or media == "":
+        declared = request.headers.get("content-length", "")
+        if declared.isdigit() and int(declared) > svc.settings.max_spec_bytes:  # refuse before reading
+            raise Problem(413, f"the body has {declared} bytes, more than the limit of "
+                          f"{svc.settings.max_spec_bytes} for a job (VOLSEG_MAX_SPEC_BYTES)", code="too_large")
         body = await _read_limited(request, svc.settings.max_spec_bytes)
         try:
             payload = json.loads(body)

@@ -136,7 +136,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         "--queues", ",".join(settings.queues),
         "--concurrency", str(settings.worker_concurrency),
         "--loglevel", settings.log_level.upper(),
-        "--hostname", f"volseg-{os.getpid()}@%h",
+        "--hostname", args.hostname or f"volseg-{os.getpid()}@%h",
         "--without-gossip",
         "--prefetch-multiplier", "1",
     ]
@@ -172,6 +172,7 @@ def register(subparsers) -> None:
     )
     w.add_argument("--queues", help="comma-separated queues to consume (VOLSEG_QUEUES, default all three)")
     w.add_argument("--concurrency", type=int, metavar="N", help="processes (VOLSEG_WORKER_CONCURRENCY, default 1)")
+    w.add_argument("--hostname", help="Celery node name (default volseg-<pid>@%%h; %%h = host name)")
     w.add_argument("--store", help="artifact store directory (VOLSEG_STORE)")
     w.add_argument("--redis-url", dest="redis_url", help="Redis URL (VOLSEG_REDIS_URL; default: embedded)")
     w.set_defaults(func=cmd_worker)

@@ -117,7 +117,7 @@ class Settings(BaseSettings):
         "stages are idempotent (content-addressed outputs), bad input is never retried.",
     )
     job_ttl: int = Field(
-        14 * 24 * 3600, ge=60, description="Seconds a job record is kept in Redis after it was last updated."
+        14 * 24 * 3600, ge=60, description="Seconds a job record is kept in Redis after it was created or last changed status."
     )
     readiness_timeout: float = Field(
         1.0, gt=0, le=30, description="Seconds /readyz waits for a worker to answer a ping."

@@ -46,8 +46,8 @@ def client(service):
 
 @pytest.fixture(scope="session")
 def dumbbell():
-    """(PLY bytes, points) of a 2000-point dumbbell."""
-    return live.dumbbell_ply(2000)
+    """(PLY bytes, points) of a 2000-point dumbbell no other test uploads (its first job computes every stage)."""
+    return live.dumbbell_ply(2000, seed=1)  # seed 0 is the one of the docs example
 
 
 @pytest.fixture(scope="session")

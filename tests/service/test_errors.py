@@ -155,3 +155,31 @@ def test_results_of_an_unfinished_job_are_409(client, service):
             body = problem(client.get(f"/v1/jobs/{jid}/{path}"), 409, "not_ready")
     finally:
         jobs.delete(jid)
+
+
+def test_job_body_over_the_spec_limit_is_413(client):
+    body = b'{"cloud_id": "' + b"0" * 64 + b'", "pad": "' + b"x" * 70_000 + b'"}'
+    problem(client.post("/v1/jobs", content=body, headers={"Content-Type": "application/json"}), 413, "too_large")
+
+
+def test_cors_is_closed_unless_configured(client, tmp_path):
+    pre = {"Origin": "http://elsewhere.example", "Access-Control-Request-Method": "POST"}
+    r = client.options("/v1/jobs", headers=pre)
+    assert "access-control-allow-origin" not in r.headers
+    assert "access-control-allow-origin" not in client.get("/healthz", headers={"Origin": pre["Origin"]}).headers
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from fastapi.testclient import TestClient
+    from service.app import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(redis_url="redis://127.0.0.1:1/0", store=tmp_path / "store",
+                              cors_origins=["http://ok.example"]))
+    with TestClient(app) as tc:
+        r = tc.options("/v1/jobs", headers={"Origin": "http://ok.example", "Access-Control-Request-Method": "POST"})
+        assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "http://ok.example"
+        r = tc.options("/v1/jobs", headers=pre)
+        assert r.headers.get("access-control-allow-origin") != pre["Origin"]

@@ -1,0 +1,44 @@
+"""The curl examples of docs/service.md, run verbatim (subprocess bash + curl) against the live server."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import nrrd
+import numpy as np
+import plyfile
+import pytest
+
+import volseg_test_live as live  # noqa: E402  (loaded by tests/service/conftest.py)
+
+DOC = live.REPO / "docs" / "service.md"
+
+
+def curl_blocks() -> list[str]:
+    text = DOC.read_text()
+    blocks = re.findall(r"<!-- curl-example -->\s*```bash\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 4, "docs/service.md lost its curl examples"
+    return blocks
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_curl_examples_run_as_documented(service, tmp_path: Path):
+    script = "set -euo pipefail\n" + "\n".join(curl_blocks())
+    env = dict(os.environ, VOLSEG=service.url, PYTHONPATH=str(live.REPO),
+               PATH=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
+    proc = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"stdout:\n{proc.stdout[-4000:]}\nstderr:\n{proc.stderr[-4000:]}"
+    assert "succeeded" in proc.stdout
+    ply = plyfile.PlyData.read(str(tmp_path / "dumbbell-2-regions.ply"))
+    labels = ply["vertex"]["label"]
+    assert len(labels) == 2000 and set(np.unique(labels)) == {0, 1}
+    rows = (tmp_path / "labels.csv").read_text().splitlines()
+    assert rows[0] == "index,label" and len(rows) == 2001
+    vol, header = nrrd.read(str(tmp_path / "mode1.nrrd"), index_order="F")
+    assert vol.ndim == 3 and "space origin" in header
+    assert '"eigenvalues"' in proc.stdout
