@@ -25,7 +25,7 @@ from volseg.params import Spec, eigen_key, grid_key, segmentation_key
 
 from . import schemas as S
 from .jobs import JobRecord, JobStore, new_job_id
-from .problems import PROBLEM_MEDIA_TYPE, Problem, ProblemDetail, spec_validation_error
+from .problems import Problem, ProblemDetail, spec_validation_error
 from .settings import STAGES, Settings
 from .store import ArtifactNotFound, ArtifactStore, CorruptArtifact
 
@@ -37,11 +37,19 @@ CSV = "text/csv"
 
 #: Raw-body Content-Types that name a format, and the ones that leave it to the filename or content.
 _CONTENT_TYPE_FORMATS = {
-    "application/ply": "ply", "application/x-ply": "ply", "model/ply": "ply", "model/x-ply": "ply",
-    "text/csv": "csv", "application/csv": "csv",
-    "application/x-npy": "npy", "application/npy": "npy",
-    "model/off": "off", "application/off": "off", "application/x-off": "off",
-    "text/x-xyz": "xyz", "chemical/x-xyz": "xyz",
+    "application/ply": "ply",
+    "application/x-ply": "ply",
+    "model/ply": "ply",
+    "model/x-ply": "ply",
+    "text/csv": "csv",
+    "application/csv": "csv",
+    "application/x-npy": "npy",
+    "application/npy": "npy",
+    "model/off": "off",
+    "application/off": "off",
+    "application/x-off": "off",
+    "text/x-xyz": "xyz",
+    "chemical/x-xyz": "xyz",
 }
 _NEUTRAL_CONTENT_TYPES = {"application/octet-stream", "text/plain", ""}
 
@@ -63,10 +71,12 @@ def services(request: Request) -> Services:
 
 
 Svc = Annotated[Services, Depends(services)]
-JobId = Annotated[str, Path(pattern=S.JOB_ID, description="Job id (from `POST /v1/jobs`).",
-                            examples=[S.EXAMPLE_JOB_ID])]
-CloudId = Annotated[str, Path(pattern=S.HEX64, description="Cloud id (SHA-256 of its points).",
-                              examples=[S.EXAMPLE_CLOUD_ID])]
+JobId = Annotated[
+    str, Path(pattern=S.JOB_ID, description="Job id (from `POST /v1/jobs`).", examples=[S.EXAMPLE_JOB_ID])
+]
+CloudId = Annotated[
+    str, Path(pattern=S.HEX64, description="Cloud id (SHA-256 of its points).", examples=[S.EXAMPLE_CLOUD_ID])
+]
 
 
 def _problems(*statuses: int) -> dict:
@@ -107,22 +117,29 @@ def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", operation_id="readyz", response_model=S.Ready, tags=["health"], responses=_problems(503),
-            summary="Broker reachable and at least one worker answering")
+@router.get(
+    "/readyz",
+    operation_id="readyz",
+    response_model=S.Ready,
+    tags=["health"],
+    responses=_problems(503),
+    summary="Broker reachable and at least one worker answering",
+)
 def readyz(svc: Svc) -> dict:
     try:
         svc.redis.ping()
     except (redis.RedisError, OSError) as exc:
-        raise Problem(503, f"the broker is unreachable: {exc}", code="broker_unavailable",
-                      headers={"Retry-After": "5"}) from None
+        raise Problem(
+            503, f"the broker is unreachable: {exc}", code="broker_unavailable", headers={"Retry-After": "5"}
+        ) from None
     if not svc.store.writable():
-        raise Problem(503, "the artifact store is not writable", code="store_unavailable",
-                      headers={"Retry-After": "5"})
+        raise Problem(503, "the artifact store is not writable", code="store_unavailable", headers={"Retry-After": "5"})
     try:
         replies = svc.celery.control.ping(timeout=svc.settings.readiness_timeout, limit=1) or []
     except Exception as exc:  # kombu errors of every sort: not ready
-        raise Problem(503, f"could not ping the workers: {exc}", code="broker_unavailable",
-                      headers={"Retry-After": "5"}) from None
+        raise Problem(
+            503, f"could not ping the workers: {exc}", code="broker_unavailable", headers={"Retry-After": "5"}
+        ) from None
     workers = sorted(name for reply in replies for name in reply)
     if not workers:
         raise Problem(503, "no worker answered", code="no_worker", headers={"Retry-After": "5"})
@@ -205,18 +222,21 @@ async def _read_limited(request: Request, limit: int) -> bytes:
     return body
 
 
-async def _upload_from_request(request: Request, format: str | None, filename: str | None,
-                               field: str) -> tuple[bytes, str | None, str | None]:
-    """(data, format hint, filename) from a multipart field or the raw body."""
+async def _upload_from_request(
+    request: Request, format: str | None, filename: str | None, field: str
+) -> tuple[bytes, str | None, str | None]:
+    """(data, format hint, filename) from a raw (not multipart) body."""
     media = _media_type(request.headers.get("content-type"))
-    if media == "multipart/form-data":
-        raise AssertionError("multipart handled by the caller")  # pragma: no cover
     name = filename or _filename_from_disposition(request.headers.get("content-disposition"))
     fmt = format
     if fmt is None and media not in _NEUTRAL_CONTENT_TYPES:
         if media not in _CONTENT_TYPE_FORMATS:
-            raise Problem(415, f"unsupported media type {media!r} for a cloud; send the file as multipart field "
-                          f"'{field}', or as the raw body with a filename or ?format=", code="unsupported_media_type")
+            raise Problem(
+                415,
+                f"unsupported media type {media!r} for a cloud; send the file as multipart field "
+                f"'{field}', or as the raw body with a filename or ?format=",
+                code="unsupported_media_type",
+            )
         if not name or "." not in name:
             fmt = _CONTENT_TYPE_FORMATS[media]
     data = await _read_limited(request, request.app.state.services.settings.max_upload_bytes)
@@ -225,8 +245,9 @@ async def _upload_from_request(request: Request, format: str | None, filename: s
 
 async def _form(request: Request):
     try:
-        return await request.form(max_files=4, max_fields=16,
-                                  max_part_size=request.app.state.services.settings.max_spec_bytes)
+        return await request.form(
+            max_files=4, max_fields=16, max_part_size=request.app.state.services.settings.max_spec_bytes
+        )
     except Problem:
         raise
     except Exception as exc:  # python-multipart / starlette parse errors
@@ -238,9 +259,12 @@ async def _form(request: Request):
 async def _form_file(form, field: str) -> tuple[bytes, str | None]:
     part = form.get(field)
     if part is None:
-        raise Problem(422, f"{field}: the multipart field '{field}' (the cloud file) is missing",
-                      code="validation_error",
-                      errors=[{"field": field, "location": "form", "message": "field required", "type": "missing"}])
+        raise Problem(
+            422,
+            f"{field}: the multipart field '{field}' (the cloud file) is missing",
+            code="validation_error",
+            errors=[{"field": field, "location": "form", "message": "field required", "type": "missing"}],
+        )
     if isinstance(part, UploadFile):
         return await part.read(), part.filename
     return part.encode("utf-8"), None
@@ -253,30 +277,51 @@ _UPLOAD_BODY = {
     "required": True,
     "content": {
         "multipart/form-data": {
-            "schema": {"type": "object", "required": ["file"],
-                       "properties": {"file": {"type": "string", "format": "binary"}}},
+            "schema": {
+                "type": "object",
+                "required": ["file"],
+                "properties": {"file": {"type": "string", "format": "binary"}},
+            },
         },
         "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
         "application/x-ply": {"schema": {"type": "string", "format": "binary"}},
-        "text/plain": {"schema": {"type": "string"},
-                       "example": "0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 1 0\n1 0 1\n0 1 1\n1 1 1\n0.5 0.5 0\n0.5 0 0.5\n"
-                       "0 0.5 0.5\n0.5 0.5 1\n"},
+        "text/plain": {
+            "schema": {"type": "string"},
+            "example": "0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 1 0\n1 0 1\n0 1 1\n1 1 1\n0.5 0.5 0\n0.5 0 0.5\n"
+            "0 0.5 0.5\n0.5 0.5 1\n",
+        },
         "text/csv": {"schema": {"type": "string"}},
     },
 }
 
-FormatHint = Annotated[str | None, Query(
-    pattern=r"^[A-Za-z0-9]{1,10}$",
-    description="Format of the cloud: ply, xyz, txt, csv, off or npy (default: from the filename, else the content). "
-    "Another value is a 415.")]
-FilenameHint = Annotated[str | None, Query(max_length=255, description="Filename of a raw-body upload (its suffix "
-                                           "names the format; kept for the labelled PLY's name).")]
+FormatHint = Annotated[
+    str | None,
+    Query(
+        pattern=r"^[A-Za-z0-9]{1,10}$",
+        description="Format of the cloud: ply, xyz, txt, csv, off or npy (default: from the filename, else the "
+        "content). Another value is a 415.",
+    ),
+]
+FilenameHint = Annotated[
+    str | None,
+    Query(
+        max_length=255,
+        description="Filename of a raw-body upload (its suffix names the format; kept for the labelled PLY's name).",
+    ),
+]
 
 
 @router.post(
-    "/v1/clouds", status_code=201, operation_id="upload_cloud", response_model=S.Cloud, tags=["clouds"], summary="Upload a point cloud",
-    responses={201: {"headers": {"Location": {"description": "URL of the cloud.", "schema": {"type": "string"}}}},
-               **_problems(400, 413, 415, 422, 503)},
+    "/v1/clouds",
+    status_code=201,
+    operation_id="upload_cloud",
+    response_model=S.Cloud,
+    tags=["clouds"],
+    summary="Upload a point cloud",
+    responses={
+        201: {"headers": {"Location": {"description": "URL of the cloud.", "schema": {"type": "string"}}}},
+        **_problems(400, 413, 415, 422, 503),
+    },
     openapi_extra={"requestBody": _UPLOAD_BODY},
 )
 async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, filename: FilenameHint = None):
@@ -294,8 +339,14 @@ async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, fi
     return JSONResponse(view, status_code=201, headers={"Location": view["links"]["self"]})
 
 
-@router.get("/v1/clouds/{cloud_id}", operation_id="get_cloud", response_model=S.Cloud, tags=["clouds"], summary="Describe a cloud",
-            responses=_problems(404, 422))
+@router.get(
+    "/v1/clouds/{cloud_id}",
+    operation_id="get_cloud",
+    response_model=S.Cloud,
+    tags=["clouds"],
+    summary="Describe a cloud",
+    responses=_problems(404, 422),
+)
 def get_cloud(cloud_id: CloudId, svc: Svc) -> dict:
     try:
         return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
@@ -310,8 +361,13 @@ def _job_view(rec: JobRecord) -> dict:
     stages = {}
     for s in STAGES:
         st = rec.stages[s]
-        stages[s] = {"status": st.status, "cached": st.cached, "seconds": st.seconds,
-                     "progress": round(min(max(st.progress, 0.0), 1.0), 6), "message": st.message}
+        stages[s] = {
+            "status": st.status,
+            "cached": st.cached,
+            "seconds": st.seconds,
+            "progress": round(min(max(st.progress, 0.0), 1.0), 6),
+            "message": st.message,
+        }
     base = f"/v1/jobs/{rec.id}"
     links = {"self": base, "cloud": f"/v1/clouds/{rec.cloud_id}"}
     if rec.stages["eigensolve"].status == "succeeded":
@@ -350,16 +406,21 @@ def enqueue(svc: Services, cloud_id: str, spec: Spec, filename: str | None = Non
     ek = eigen_key(gk, spec.eigen)
     sk = segmentation_key(ek, spec.segmentation)
     job_id = new_job_id()
-    svc.jobs.create(job_id, cloud_id, spec.canonical_json(), {"grid": gk, "eigen": ek, "segmentation": sk},
-                    filename)
+    svc.jobs.create(job_id, cloud_id, spec.canonical_json(), {"grid": gk, "eigen": ek, "segmentation": sk}, filename)
     dump = spec.model_dump(mode="json")
     sigs = [
-        svc.celery.signature("volseg.density", args=(job_id, cloud_id, gk, dump["density"], dump["grid"]),
-                             immutable=True, queue="density"),
-        svc.celery.signature("volseg.eigensolve", args=(job_id, gk, ek, dump["eigen"]),
-                             immutable=True, queue="eigensolve"),
-        svc.celery.signature("volseg.segmentation", args=(job_id, gk, ek, sk, dump["segmentation"]),
-                             immutable=True, queue="segmentation"),
+        svc.celery.signature(
+            "volseg.density",
+            args=(job_id, cloud_id, gk, dump["density"], dump["grid"]),
+            immutable=True,
+            queue="density",
+        ),
+        svc.celery.signature(
+            "volseg.eigensolve", args=(job_id, gk, ek, dump["eigen"]), immutable=True, queue="eigensolve"
+        ),
+        svc.celery.signature(
+            "volseg.segmentation", args=(job_id, gk, ek, sk, dump["segmentation"]), immutable=True, queue="segmentation"
+        ),
     ]
     try:
         result = chain(*sigs).apply_async()
@@ -385,9 +446,12 @@ def _parse_spec_text(text: str | bytes | None, limit: int) -> Spec:
     try:
         payload = json.loads(text)
     except ValueError as exc:
-        raise Problem(422, f"spec: not valid JSON ({exc})", code="validation_error",
-                      errors=[{"field": "spec", "location": "form", "message": f"invalid JSON: {exc}",
-                               "type": "json_invalid"}]) from None
+        raise Problem(
+            422,
+            f"spec: not valid JSON ({exc})",
+            code="validation_error",
+            errors=[{"field": "spec", "location": "form", "message": f"invalid JSON: {exc}", "type": "json_invalid"}],
+        ) from None
     try:
         return Spec.model_validate(payload)
     except ValidationError as exc:
@@ -406,8 +470,11 @@ _JOB_BODY = {
                 "required": ["cloud"],
                 "properties": {
                     "cloud": {"type": "string", "format": "binary", "description": "The cloud file."},
-                    "spec": {"type": "string", "description": "The spec as JSON text (default: all defaults).",
-                             "example": '{"grid": {"spacing_factor": 1.5}, "segmentation": {"regions": 2}}'},
+                    "spec": {
+                        "type": "string",
+                        "description": "The spec as JSON text (default: all defaults).",
+                        "example": '{"grid": {"spacing_factor": 1.5}, "segmentation": {"regions": 2}}',
+                    },
                 },
             }
         },
@@ -416,9 +483,16 @@ _JOB_BODY = {
 
 
 @router.post(
-    "/v1/jobs", status_code=202, operation_id="submit_job", response_model=S.Job, tags=["jobs"], summary="Submit a segmentation job",
-    responses={202: {"headers": {"Location": {"description": "URL of the job.", "schema": {"type": "string"}}}},
-               **_problems(400, 404, 413, 415, 422, 503)},
+    "/v1/jobs",
+    status_code=202,
+    operation_id="submit_job",
+    response_model=S.Job,
+    tags=["jobs"],
+    summary="Submit a segmentation job",
+    responses={
+        202: {"headers": {"Location": {"description": "URL of the job.", "schema": {"type": "string"}}}},
+        **_problems(400, 404, 413, 415, 422, 503),
+    },
     openapi_extra={"requestBody": _JOB_BODY},
 )
 async def submit_job(request: Request, svc: Svc):
@@ -439,40 +513,62 @@ async def submit_job(request: Request, svc: Svc):
     elif media == "application/json" or media.endswith("+json") or media == "":
         declared = request.headers.get("content-length", "")
         if declared.isdigit() and int(declared) > svc.settings.max_spec_bytes:  # refuse before reading
-            raise Problem(413, f"the body has {declared} bytes, more than the limit of "
-                          f"{svc.settings.max_spec_bytes} for a job (VOLSEG_MAX_SPEC_BYTES)", code="too_large")
+            raise Problem(
+                413,
+                f"the body has {declared} bytes, more than the limit of "
+                f"{svc.settings.max_spec_bytes} for a job (VOLSEG_MAX_SPEC_BYTES)",
+                code="too_large",
+            )
         body = await _read_limited(request, svc.settings.max_spec_bytes)
         try:
             payload = json.loads(body)
         except ValueError as exc:
-            raise Problem(422, f"(body): not valid JSON ({exc})", code="validation_error",
-                          errors=[{"field": "(body)", "location": "body", "message": f"invalid JSON: {exc}",
-                                   "type": "json_invalid"}]) from None
+            raise Problem(
+                422,
+                f"(body): not valid JSON ({exc})",
+                code="validation_error",
+                errors=[
+                    {"field": "(body)", "location": "body", "message": f"invalid JSON: {exc}", "type": "json_invalid"}
+                ],
+            ) from None
         try:
             sub = S.JobSubmit.model_validate(payload)
         except ValidationError as exc:
             raise spec_validation_error(exc, (), "body") from None
         spec, cloud_id = sub.spec, sub.cloud_id
     else:
-        raise Problem(415, f"unsupported media type {media!r}: send application/json or multipart/form-data",
-                      code="unsupported_media_type")
+        raise Problem(
+            415,
+            f"unsupported media type {media!r}: send application/json or multipart/form-data",
+            code="unsupported_media_type",
+        )
     rec = await run_in_threadpool(enqueue, svc, cloud_id, spec, filename)
     view = _job_view(rec)
     return JSONResponse(view, status_code=202, headers={"Location": view["links"]["self"]})
 
 
-@router.get("/v1/jobs/{job_id}", operation_id="get_job", response_model=S.Job, tags=["jobs"], summary="Status, progress and stages of a job",
-            responses=_problems(404, 422, 503))
+@router.get(
+    "/v1/jobs/{job_id}",
+    operation_id="get_job",
+    response_model=S.Job,
+    tags=["jobs"],
+    summary="Status, progress and stages of a job",
+    responses=_problems(404, 422, 503),
+)
 def get_job(job_id: JobId, svc: Svc) -> dict:
     return _job_view(_job_or_404(svc, job_id))
 
 
 @router.delete(
-    "/v1/jobs/{job_id}", tags=["jobs"], operation_id="delete_job",
+    "/v1/jobs/{job_id}",
+    tags=["jobs"],
+    operation_id="delete_job",
     summary="Cancel a queued or running job, or remove a finished one",
-    responses={200: {"model": S.Job, "description": "The job was queued or running and is now cancelled."},
-               204: {"description": "The finished job was removed (its cached artifacts stay)."},
-               **_problems(404, 422, 503)},
+    responses={
+        200: {"model": S.Job, "description": "The job was queued or running and is now cancelled."},
+        204: {"description": "The finished job was removed (its cached artifacts stay)."},
+        **_problems(404, 422, 503),
+    },
     status_code=200,
 )
 def delete_job(job_id: JobId, svc: Svc):
@@ -503,8 +599,9 @@ def _load(svc: Services, kind: str, key: str, names: list[str] | None = None):
     except (ArtifactNotFound, CorruptArtifact) as exc:
         if isinstance(exc, CorruptArtifact):
             svc.store.quarantine(kind, key)
-        raise Problem(409, f"the {kind} result is no longer available ({exc}); submit the job again",
-                      code="result_gone") from None
+        raise Problem(
+            409, f"the {kind} result is no longer available ({exc}); submit the job again", code="result_gone"
+        ) from None
 
 
 def _require(rec: JobRecord, what: str, stage: str | None = None) -> None:
@@ -515,8 +612,12 @@ def _require(rec: JobRecord, what: str, stage: str | None = None) -> None:
     if rec.status in ("failed", "cancelled"):
         reason = f": {rec.error['detail']}" if rec.error else ""
         raise Problem(409, f"job {rec.id} {rec.status}{reason}; it has no {what}", code=f"job_{rec.status}")
-    raise Problem(409, f"job {rec.id} is {rec.status}; its {what} are not ready yet", code="not_ready",
-                  headers={"Retry-After": "2"})
+    raise Problem(
+        409,
+        f"job {rec.id} is {rec.status}; its {what} are not ready yet",
+        code="not_ready",
+        headers={"Retry-After": "2"},
+    )
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
@@ -526,13 +627,19 @@ def _npy_bytes(array: np.ndarray) -> bytes:
 
 
 @router.get(
-    "/v1/jobs/{job_id}/labels", operation_id="get_labels", tags=["results"], summary="Region of every point",
+    "/v1/jobs/{job_id}/labels",
+    operation_id="get_labels",
+    tags=["results"],
+    summary="Region of every point",
     response_model=S.Labels,
-    responses={200: {"content": {NPY: {"schema": {"type": "string", "format": "binary"}},
-                                 CSV: {"schema": {"type": "string"}}},
-                     "description": "`{\"labels\": [...]}` in input order (JSON); `?format=npy` an int32 NPY "
-                     "array; `?format=csv` rows `index,label`."},
-               **_problems(404, 409, 422, 503)},
+    responses={
+        200: {
+            "content": {NPY: {"schema": {"type": "string", "format": "binary"}}, CSV: {"schema": {"type": "string"}}},
+            "description": '`{"labels": [...]}` in input order (JSON); `?format=npy` an int32 NPY '
+            "array; `?format=csv` rows `index,label`.",
+        },
+        **_problems(404, 409, 422, 503),
+    },
 )
 def get_labels(job_id: JobId, svc: Svc, format: Literal["json", "npy", "csv"] = "json"):
     from volseg.output import labels_bytes
@@ -543,8 +650,11 @@ def get_labels(job_id: JobId, svc: Svc, format: Literal["json", "npy", "csv"] = 
     if format == "json":
         return Response(labels_bytes(labels, "json"), media_type="application/json")
     media = NPY if format == "npy" else CSV
-    return Response(labels_bytes(labels, format), media_type=media,
-                    headers={"Content-Disposition": f'attachment; filename="labels-{job_id}.{format}"'})
+    return Response(
+        labels_bytes(labels, format),
+        media_type=media,
+        headers={"Content-Disposition": f'attachment; filename="labels-{job_id}.{format}"'},
+    )
 
 
 def _download_stem(svc: Services, rec: JobRecord) -> str:
@@ -559,13 +669,22 @@ def _download_stem(svc: Services, rec: JobRecord) -> str:
 
 
 @router.get(
-    "/v1/jobs/{job_id}/labels.ply", operation_id="get_labels_ply", tags=["results"], summary="The labelled PLY, for download",
+    "/v1/jobs/{job_id}/labels.ply",
+    operation_id="get_labels_ply",
+    tags=["results"],
+    summary="The labelled PLY, for download",
     response_class=Response,
-    responses={200: {**_binary(PLY, "Binary little-endian PLY: the input's vertex properties plus `label` and "
-                                    "`red green blue`."),
-                     "headers": {"Content-Disposition": {"description": "`attachment; filename=\"….ply\"`",
-                                                         "schema": {"type": "string"}}}},
-               **_problems(404, 409, 422, 503)},
+    responses={
+        200: {
+            **_binary(
+                PLY, "Binary little-endian PLY: the input's vertex properties plus `label` and `red green blue`."
+            ),
+            "headers": {
+                "Content-Disposition": {"description": '`attachment; filename="….ply"`', "schema": {"type": "string"}}
+            },
+        },
+        **_problems(404, 409, 422, 503),
+    },
 )
 def get_labels_ply(job_id: JobId, svc: Svc, encoding: Literal["binary", "ascii"] = "binary"):
     from volseg.output import labelled_ply_bytes
@@ -574,8 +693,9 @@ def get_labels_ply(job_id: JobId, svc: Svc, encoding: Literal["binary", "ascii"]
     _require(rec, "labels")
     labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
     cloud = _load(svc, "clouds", rec.cloud_id)
-    data = labelled_ply_bytes(cloud.arrays["points"], labels, cloud.arrays.get("properties"),
-                              binary=encoding == "binary")
+    data = labelled_ply_bytes(
+        cloud.arrays["points"], labels, cloud.arrays.get("properties"), binary=encoding == "binary"
+    )
     filename = f"{_download_stem(svc, rec)}-{rec.spec['segmentation']['regions']}-regions.ply"
     return Response(data, media_type=PLY, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
 
@@ -584,8 +704,14 @@ def _finite_or_none(values) -> list[float | None]:
     return [None if not math.isfinite(float(v)) else float(v) for v in values]
 
 
-@router.get("/v1/jobs/{job_id}/eigenvalues", operation_id="get_eigenvalues", response_model=S.Eigenvalues, tags=["results"],
-            summary="Eigenvalues of the volumetric Laplace–Beltrami operator", responses=_problems(404, 409, 422, 503))
+@router.get(
+    "/v1/jobs/{job_id}/eigenvalues",
+    operation_id="get_eigenvalues",
+    response_model=S.Eigenvalues,
+    tags=["results"],
+    summary="Eigenvalues of the volumetric Laplace–Beltrami operator",
+    responses=_problems(404, 409, 422, 503),
+)
 def get_eigenvalues(job_id: JobId, svc: Svc) -> dict:
     rec = _job_or_404(svc, job_id)
     _require(rec, "eigenvalues", "eigensolve")
@@ -597,8 +723,15 @@ def get_eigenvalues(job_id: JobId, svc: Svc) -> dict:
     }
 
 
-Mode = Annotated[int, Path(ge=0, le=63, description="Eigenfunction index: 0 is the constant mode, 1 the first "
-                           "non-constant one (= `spec.segmentation.modes` numbering).")]
+Mode = Annotated[
+    int,
+    Path(
+        ge=0,
+        le=63,
+        description="Eigenfunction index: 0 is the constant mode, 1 the first "
+        "non-constant one (= `spec.segmentation.modes` numbering).",
+    ),
+]
 
 
 def _mode_or_404(art, mode: int) -> None:
@@ -618,21 +751,32 @@ def _grid_headers(grid: dict, mode: int, eigenvalue: float) -> dict:
 
 _GRID_HEADERS = {
     "X-Grid-Origin": {"description": "Grid origin `x,y,z` (node (0,0,0)).", "schema": {"type": "string"}},
-    "X-Grid-Spacing": {"description": "Grid spacing h: node (i,j,k) is at origin + h·(i,j,k).",
-                       "schema": {"type": "string"}},
+    "X-Grid-Spacing": {
+        "description": "Grid spacing h: node (i,j,k) is at origin + h·(i,j,k).",
+        "schema": {"type": "string"},
+    },
     "X-Grid-Shape": {"description": "Grid shape `nx,ny,nz` (= the array's shape).", "schema": {"type": "string"}},
 }
 
 
 @router.get(
-    "/v1/jobs/{job_id}/eigenfunctions/{mode}", operation_id="get_eigenfunction", tags=["results"], summary="An eigenfunction on the grid (a volume)",
+    "/v1/jobs/{job_id}/eigenfunctions/{mode}",
+    operation_id="get_eigenfunction",
+    tags=["results"],
+    summary="An eigenfunction on the grid (a volume)",
     response_class=Response,
-    responses={200: {"description": "float64 volume indexed [i, j, k], NaN outside Ω: NPY (default) or NRRD "
-                                    "(`?format=nrrd`, origin and spacing in its header).",
-                     "content": {NPY: {"schema": {"type": "string", "format": "binary"}},
-                                 NRRD: {"schema": {"type": "string", "format": "binary"}}},
-                     "headers": _GRID_HEADERS},
-               **_problems(404, 409, 422, 503)},
+    responses={
+        200: {
+            "description": "float64 volume indexed [i, j, k], NaN outside Ω: NPY (default) or NRRD "
+            "(`?format=nrrd`, origin and spacing in its header).",
+            "content": {
+                NPY: {"schema": {"type": "string", "format": "binary"}},
+                NRRD: {"schema": {"type": "string", "format": "binary"}},
+            },
+            "headers": _GRID_HEADERS,
+        },
+        **_problems(404, 409, 422, 503),
+    },
 )
 def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, format: Literal["npy", "nrrd"] = "npy"):
     from volseg.output import volume_nrrd_bytes
@@ -656,11 +800,18 @@ def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, format: Literal["npy"
 
 
 @router.get(
-    "/v1/jobs/{job_id}/eigenfunctions/{mode}/points", operation_id="get_eigenfunction_points", response_model=S.PointValues, tags=["results"],
+    "/v1/jobs/{job_id}/eigenfunctions/{mode}/points",
+    operation_id="get_eigenfunction_points",
+    response_model=S.PointValues,
+    tags=["results"],
     summary="An eigenfunction at the input points",
-    responses={200: {"content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
-                     "description": "JSON, or a float64 NPY array with `?format=npy`."},
-               **_problems(404, 409, 422, 503)},
+    responses={
+        200: {
+            "content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
+            "description": "JSON, or a float64 NPY array with `?format=npy`.",
+        },
+        **_problems(404, 409, 422, 503),
+    },
 )
 def get_eigenfunction_points(job_id: JobId, mode: Mode, svc: Svc, format: Literal["json", "npy"] = "json"):
     rec = _job_or_404(svc, job_id)

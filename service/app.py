@@ -69,9 +69,13 @@ class BodyLimitMiddleware:
             if length < 0:
                 resp = problem_response(req, 400, "invalid Content-Length header", code="bad_request")
             else:
-                resp = problem_response(req, 413, f"the body has {length} bytes, more than the limit of "
-                                        f"{self.max_bytes} (VOLSEG_MAX_UPLOAD_BYTES)", code="too_large",
-                                        headers={"Connection": "close"})
+                resp = problem_response(
+                    req,
+                    413,
+                    f"the body has {length} bytes, more than the limit of {self.max_bytes} (VOLSEG_MAX_UPLOAD_BYTES)",
+                    code="too_large",
+                    headers={"Connection": "close"},
+                )
             return await resp(scope, receive, send)
         seen = 0
         limit = self.max_bytes
@@ -84,17 +88,22 @@ class BodyLimitMiddleware:
                 if seen > limit:
                     from starlette.exceptions import HTTPException
 
-                    raise HTTPException(413, f"the body is larger than the limit of {limit} bytes "
-                                        "(VOLSEG_MAX_UPLOAD_BYTES)")
+                    raise HTTPException(
+                        413, f"the body is larger than the limit of {limit} bytes (VOLSEG_MAX_UPLOAD_BYTES)"
+                    )
             return message
 
         return await self.app(scope, limited, send)
 
 
 _JOB_LINKS = {
-    "GetJob": "get_job", "GetLabels": "get_labels", "GetLabelledPly": "get_labels_ply",
-    "GetEigenvalues": "get_eigenvalues", "GetEigenfunction": "get_eigenfunction",
-    "GetEigenfunctionAtPoints": "get_eigenfunction_points", "DeleteJob": "delete_job",
+    "GetJob": "get_job",
+    "GetLabels": "get_labels",
+    "GetLabelledPly": "get_labels_ply",
+    "GetEigenvalues": "get_eigenvalues",
+    "GetEigenfunction": "get_eigenfunction",
+    "GetEigenfunctionAtPoints": "get_eigenfunction_points",
+    "DeleteJob": "delete_job",
 }
 
 
@@ -159,8 +168,15 @@ def create_app(settings: Settings | None = None, *, broker_label: str | None = N
             allow_origins=s.cors_origins,
             allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["Content-Type", "Content-Disposition"],
-            expose_headers=["Location", "Content-Disposition", "Retry-After", "X-Grid-Origin", "X-Grid-Spacing",
-                            "X-Grid-Shape", "X-Eigenvalue"],
+            expose_headers=[
+                "Location",
+                "Content-Disposition",
+                "Retry-After",
+                "X-Grid-Origin",
+                "X-Grid-Spacing",
+                "X-Grid-Shape",
+                "X-Eigenvalue",
+            ],
         )
     app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_upload_bytes)
 

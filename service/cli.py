@@ -79,13 +79,24 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         if not args.no_worker:
             cmd = [sys.executable, "-m", "volseg.cli", "worker", "--concurrency", str(args.workers)]
-            worker = subprocess.Popen(cmd, env=_child_env(settings, url), cwd=os.getcwd(),
-                                      preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None)
-            log.warning("worker started (pid %d, %d process%s)", worker.pid, args.workers,
-                        "" if args.workers == 1 else "es")
+            worker = subprocess.Popen(
+                cmd,
+                env=_child_env(settings, url),
+                cwd=os.getcwd(),
+                preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None,
+            )
+            log.warning(
+                "worker started (pid %d, %d process%s)", worker.pid, args.workers, "" if args.workers == 1 else "es"
+            )
         app = create_app(settings, broker_label="embedded" if embedded else None)
-        config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
-                                proxy_headers=True, timeout_graceful_shutdown=10)
+        config = uvicorn.Config(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level.lower(),
+            proxy_headers=True,
+            timeout_graceful_shutdown=10,
+        )
         server = uvicorn.Server(config)
         # uvicorn re-raises SIGTERM/SIGINT after its shutdown, which would kill this process before
         # the worker and the embedded Redis are stopped: handle the signals here instead.
@@ -133,12 +144,17 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     argv = [
         "worker",
-        "--queues", ",".join(settings.queues),
-        "--concurrency", str(settings.worker_concurrency),
-        "--loglevel", settings.log_level.upper(),
-        "--hostname", args.hostname or f"volseg-{os.getpid()}@%h",
+        "--queues",
+        ",".join(settings.queues),
+        "--concurrency",
+        str(settings.worker_concurrency),
+        "--loglevel",
+        settings.log_level.upper(),
+        "--hostname",
+        args.hostname or f"volseg-{os.getpid()}@%h",
         "--without-gossip",
-        "--prefetch-multiplier", "1",
+        "--prefetch-multiplier",
+        "1",
     ]
     try:
         app.worker_main(argv)
@@ -161,8 +177,13 @@ def register(subparsers) -> None:
     p.add_argument("--redis-url", dest="redis_url", help="Redis URL (VOLSEG_REDIS_URL; default: embedded)")
     p.add_argument("--no-worker", action="store_true", help="run the API alone")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="worker processes (stages run in parallel)")
-    p.add_argument("--shutdown-grace", type=float, default=15.0, metavar="S",
-                   help="seconds the worker may take to finish its stage on shutdown")
+    p.add_argument(
+        "--shutdown-grace",
+        type=float,
+        default=15.0,
+        metavar="S",
+        help="seconds the worker may take to finish its stage on shutdown",
+    )
     p.set_defaults(func=cmd_serve)
 
     w = subparsers.add_parser(

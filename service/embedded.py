@@ -17,6 +17,7 @@ is the default.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import signal
@@ -63,10 +64,10 @@ class EmbeddedRedis:
 
     def __init__(self, directory: str | os.PathLike):
         self.dir = Path(directory).expanduser().resolve()
-        self.dir.mkdir(parents=True, exist_ok=True)
         sock = self.dir / "redis.sock"
-        if len(str(sock)) > _MAX_SOCKET_PATH:
-            sock = Path(tempfile.mkdtemp(prefix="volseg-redis-")) / "redis.sock"
+        if len(str(sock)) > _MAX_SOCKET_PATH:  # rare: a very deep directory; same path for every process
+            digest = hashlib.sha256(str(self.dir).encode()).hexdigest()[:16]
+            sock = Path(tempfile.gettempdir()) / f"volseg-redis-{digest}.sock"
         self.socket = sock
         self.proc: subprocess.Popen | None = None
         self.owner = False
@@ -87,6 +88,7 @@ class EmbeddedRedis:
 
     def start(self, timeout: float = 15.0) -> "EmbeddedRedis":
         """Start the server, or attach to one that already answers on the socket."""
+        self.dir.mkdir(parents=True, exist_ok=True)
         if self.socket.exists() and self.ping():
             return self  # another volseg process started it: share it, don't own it
         if self.socket.exists():

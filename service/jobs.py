@@ -254,8 +254,14 @@ class JobStore:
         return self._set(job_id, {f"{stage}.{k}": v for k, v in fields.items()})
 
     def stage_done(self, job_id: str, stage: str, *, cached: bool, seconds: float, message: str | None = None) -> str:
-        self.stage(job_id, stage, status="succeeded", cached=cached, seconds=round(seconds, 6),
-                   message=message or ("reused from the cache" if cached else "done"))
+        self.stage(
+            job_id,
+            stage,
+            status="succeeded",
+            cached=cached,
+            seconds=round(seconds, 6),
+            message=message or ("reused from the cache" if cached else "done"),
+        )
         return self.report(job_id, stage, 1.0, "")
 
     def report(self, job_id: str, stage: str, fraction: float, message: str) -> str:
@@ -286,7 +292,7 @@ def redis_client(url: str, **kwargs) -> redis.Redis:
     kwargs.setdefault("socket_connect_timeout", 5)
     kwargs.setdefault("health_check_interval", 30)
     if url.startswith("redis+socket://"):
-        url = "unix://" + url[len("redis+socket://"):]
+        url = "unix://" + url[len("redis+socket://") :]
     if url.startswith("unix://"):
         kwargs.pop("socket_connect_timeout", None)
     return redis.Redis.from_url(url, **kwargs)

@@ -177,7 +177,9 @@ def field_errors(errors: list[dict], prefix: tuple = (), location: str | None = 
         if e.get("type") == "json_invalid" and ctx.get("error"):
             msg = f"JSON decode error: {ctx['error']}"
             name = "(body)"
-        out.append({"field": name, "location": where or "body", "message": msg, "type": str(e.get("type", "value_error"))})
+        out.append(
+            {"field": name, "location": where or "body", "message": msg, "type": str(e.get("type", "value_error"))}
+        )
     return out
 
 
@@ -186,8 +188,7 @@ def validation_problem(request: Request | None, errors: list[dict]) -> JSONRespo
     detail = f"{first['field']}: {first['message']}"
     if len(errors) > 1:
         detail += f" (and {len(errors) - 1} more)"
-    return problem_response(request, 422, detail, code="validation_error", title="Unprocessable Content",
-                            errors=errors)
+    return problem_response(request, 422, detail, code="validation_error", title="Unprocessable Content", errors=errors)
 
 
 def spec_validation_error(exc: ValidationError, prefix: tuple = ("spec",), location: str = "body") -> Problem:
@@ -226,8 +227,9 @@ def _allowed_methods(request: Request) -> str:
 def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem):
-        return problem_response(request, exc.status, exc.detail, code=exc.code, title=exc.title,
-                                headers=exc.headers, **exc.extra)
+        return problem_response(
+            request, exc.status, exc.detail, code=exc.code, title=exc.title, headers=exc.headers, **exc.extra
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
@@ -252,8 +254,11 @@ def install_handlers(app: FastAPI) -> None:
     async def _unavailable(request: Request, exc: Exception):
         log.warning("broker unavailable: %r", exc)
         return problem_response(
-            request, 503, "the job broker (Redis) is unreachable; try again shortly",
-            code="broker_unavailable", headers={"Retry-After": str(RETRY_AFTER_SECONDS)},
+            request,
+            503,
+            "the job broker (Redis) is unreachable; try again shortly",
+            code="broker_unavailable",
+            headers={"Retry-After": str(RETRY_AFTER_SECONDS)},
         )
 
     for cls in (redis.ConnectionError, redis.TimeoutError, OperationalError):

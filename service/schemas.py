@@ -40,13 +40,18 @@ class Cloud(BaseModel):
         }
     )
 
-    id: str = Field(pattern=HEX64, description="SHA-256 of the parsed points (little-endian float64, input order): "
-                    "the same cloud in another format has the same id.")
+    id: str = Field(
+        pattern=HEX64,
+        description="SHA-256 of the parsed points (little-endian float64, input order): "
+        "the same cloud in another format has the same id.",
+    )
     points: int = Field(ge=1, description="Number of points.")
     bbox: BoundingBox = Field(description="Axis-aligned bounding box.")
     format: str = Field(description="Format the cloud was first read from.")
     filename: str | None = Field(None, description="Name of the first upload, if it had one.")
-    properties: list[str] = Field(default_factory=list, description="Per-point properties kept (PLY vertex properties).")
+    properties: list[str] = Field(
+        default_factory=list, description="Per-point properties kept (PLY vertex properties)."
+    )
     created_at: datetime
     links: dict[str, str]
 
@@ -76,8 +81,11 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 class Stage(BaseModel):
     status: StageStatus = Field(description="`waiting` = another job is computing the same artifact.")
-    cached: bool | None = Field(None, description="True when the stage's result was reused (from an earlier or a "
-                                "concurrent job), false when this job computed it, null before it ran.")
+    cached: bool | None = Field(
+        None,
+        description="True when the stage's result was reused (from an earlier or a "
+        "concurrent job), false when this job computed it, null before it ran.",
+    )
     seconds: float | None = Field(None, ge=0, description="Wall-clock seconds the stage took in this job.")
     progress: float = Field(0.0, ge=0, le=1)
     message: str | None = None
@@ -114,8 +122,13 @@ class Job(BaseModel):
                     "finished_at": None,
                     "stages": {
                         "density": {"status": "succeeded", "cached": True, "seconds": 0.01, "progress": 1.0},
-                        "eigensolve": {"status": "running", "cached": False, "seconds": None, "progress": 0.5,
-                                       "message": "eigensolve"},
+                        "eigensolve": {
+                            "status": "running",
+                            "cached": False,
+                            "seconds": None,
+                            "progress": 0.5,
+                            "message": "eigensolve",
+                        },
                         "segmentation": {"status": "pending", "cached": None, "seconds": None, "progress": 0.0},
                     },
                     "error": None,
@@ -145,7 +158,8 @@ class Labels(BaseModel):
 class Eigenvalues(BaseModel):
     eigenvalues: list[float] = Field(description="λ0 ≤ λ1 ≤ …; λ0 ≈ 0 is the constant mode (mode 0).")
     tangential_fraction: list[float | None] = Field(
-        description="Share of each mode's gradient energy that is tangential to the shape (null for λ0).")
+        description="Share of each mode's gradient energy that is tangential to the shape (null for λ0)."
+    )
     grid: dict = Field(description="`origin`, `spacing` and `shape` of the grid the eigenfunctions live on.")
 
 
@@ -161,6 +175,7 @@ class Health(BaseModel):
 
 class Ready(BaseModel):
     status: Literal["ready"]
-    broker: Literal["embedded", "redis"] = Field(description="`embedded` (started by `volseg serve`) or `redis` "
-                                                 "(VOLSEG_REDIS_URL).")
+    broker: Literal["embedded", "redis"] = Field(
+        description="`embedded` (started by `volseg serve`) or `redis` (VOLSEG_REDIS_URL)."
+    )
     workers: list[str] = Field(description="Celery workers that answered the ping.")

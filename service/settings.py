@@ -71,9 +71,7 @@ class Settings(BaseSettings):
     max_spec_bytes: int = Field(
         64 * 1024, ge=256, description="Largest JSON body (job submission) or `spec` form field accepted."
     )
-    max_points: int = Field(
-        5_000_000, ge=4, description="Most points a cloud may have (413 above)."
-    )
+    max_points: int = Field(5_000_000, ge=4, description="Most points a cloud may have (413 above).")
 
     # ------------------------------------------------------------------ worker and queue
     worker_concurrency: int = Field(
@@ -107,7 +105,10 @@ class Settings(BaseSettings):
         "renews it every third of this, so a dead worker's lock frees itself after at most this long.",
     )
     lock_poll_interval: float = Field(
-        0.5, gt=0, le=10, description="How often a job waiting for another job's computation of the same stage looks again (s)."
+        0.5,
+        gt=0,
+        le=10,
+        description="How often a job waiting for another job's computation of the same stage looks again (s).",
     )
     stage_retries: int = Field(
         3,
@@ -117,7 +118,9 @@ class Settings(BaseSettings):
         "stages are idempotent (content-addressed outputs), bad input is never retried.",
     )
     job_ttl: int = Field(
-        14 * 24 * 3600, ge=60, description="Seconds a job record is kept in Redis after it was created or last changed status."
+        14 * 24 * 3600,
+        ge=60,
+        description="Seconds a job record is kept in Redis after it was created or last changed status.",
     )
     readiness_timeout: float = Field(
         1.0, gt=0, le=30, description="Seconds /readyz waits for a worker to answer a ping."

@@ -83,14 +83,21 @@ class _Proc:
             r = redis_client(url, decode_responses=False)
             keys = list(r.scan_iter(match=self.env["VOLSEG_KEY_PREFIX"] + ":*", count=1000))
             for i in range(0, len(keys), 500):
-                r.delete(*keys[i:i + 500])
+                r.delete(*keys[i : i + 500])
         except redis.RedisError:
             pass
 
     def _spawn(self, cmd: list[str], env: dict, cwd: Path) -> None:
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=self._log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd,
+            env=env,
+            cwd=cwd,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
 
     def log_tail(self, n: int = 4000) -> str:
         try:
@@ -138,8 +145,18 @@ class LiveService(_Proc):
         return Path(self.env["VOLSEG_STORE"])
 
     def start(self, timeout: float = 90.0) -> "LiveService":
-        cmd = [PYTHON, "-m", "volseg.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-               "--workers", str(self.workers)]
+        cmd = [
+            PYTHON,
+            "-m",
+            "volseg.cli",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--workers",
+            str(self.workers),
+        ]
         self._spawn(cmd, self.env, self.tmp)
         deadline = time.monotonic() + timeout
         last = None
@@ -182,8 +199,13 @@ class LiveWorker(_Proc):
         from worker.celery_app import make_celery
         from service.settings import Settings
 
-        app = make_celery(Settings(redis_url=self.env["VOLSEG_REDIS_URL"], key_prefix=self.env["VOLSEG_KEY_PREFIX"],
-                                   store=self.env["VOLSEG_STORE"]))
+        app = make_celery(
+            Settings(
+                redis_url=self.env["VOLSEG_REDIS_URL"],
+                key_prefix=self.env["VOLSEG_KEY_PREFIX"],
+                store=self.env["VOLSEG_STORE"],
+            )
+        )
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -241,6 +263,6 @@ def matched_agreement(labels: np.ndarray, truth: np.ndarray) -> float:
     b = np.unique(truth)
     best = 0
     for perm in permutations(b, min(len(a), len(b))):
-        hits = sum(int(np.sum((labels == x) & (truth == y))) for x, y in zip(a, perm))
+        hits = sum(int(np.sum((labels == x) & (truth == y))) for x, y in zip(a, perm, strict=False))
         best = max(best, hits)
     return best / len(labels)

@@ -185,9 +185,16 @@ def run_stage(task: StageTask, job_id: str, key: str, compute) -> None:
         raise Ignore()
     attempts = res.redis.hincrby(jobs.key(job_id), f"{stage}.attempts", 1)
     if attempts > S.stage_retries + 2:
-        jobs.fail(job_id, {"code": "too_many_attempts", "stage": stage,
-                           "detail": f"the {stage} stage was started {attempts - 1} times without finishing "
-                           "(did a worker crash or run out of memory?)"}, stage)
+        jobs.fail(
+            job_id,
+            {
+                "code": "too_many_attempts",
+                "stage": stage,
+                "detail": f"the {stage} stage was started {attempts - 1} times without finishing "
+                "(did a worker crash or run out of memory?)",
+            },
+            stage,
+        )
         raise Ignore()
     t0 = time.perf_counter()
     if store.exists(kind, key):
@@ -200,8 +207,13 @@ def run_stage(task: StageTask, job_id: str, key: str, compute) -> None:
     try:
         while not lock.acquire(wait=S.lock_poll_interval):
             if store.exists(kind, key):
-                jobs.stage_done(job_id, stage, cached=True, seconds=time.perf_counter() - t0,
-                                message="computed by another job at the same time")
+                jobs.stage_done(
+                    job_id,
+                    stage,
+                    cached=True,
+                    seconds=time.perf_counter() - t0,
+                    message="computed by another job at the same time",
+                )
                 return
             if not waiting:
                 waiting = True
@@ -211,8 +223,13 @@ def run_stage(task: StageTask, job_id: str, key: str, compute) -> None:
             if time.monotonic() > deadline:
                 raise StageWaitTimeout(f"waited longer than {S.time_limit(stage):g} s for another job's {stage}")
         if store.exists(kind, key):  # finished between our check and the lock
-            jobs.stage_done(job_id, stage, cached=True, seconds=time.perf_counter() - t0,
-                            message="computed by another job at the same time")
+            jobs.stage_done(
+                job_id,
+                stage,
+                cached=True,
+                seconds=time.perf_counter() - t0,
+                message="computed by another job at the same time",
+            )
             return
         jobs.stage(job_id, stage, status="running", message="computing")
         arrays, meta = compute(_progress_reporter(jobs, job_id, stage))
@@ -239,13 +256,26 @@ def stage_body(task: StageTask, job_id: str, key: str, compute, last: bool = Fal
         res.jobs.fail(job_id, err, stage)
         raise Ignore()
     except SoftTimeLimitExceeded:
-        res.jobs.fail(job_id, {"code": "time_limit", "stage": stage,
-                               "detail": f"the {stage} stage exceeded its time limit of "
-                               f"{S.soft_time_limit(stage):g} s"}, stage)
+        res.jobs.fail(
+            job_id,
+            {
+                "code": "time_limit",
+                "stage": stage,
+                "detail": f"the {stage} stage exceeded its time limit of {S.soft_time_limit(stage):g} s",
+            },
+            stage,
+        )
         raise Ignore()
     except CorruptArtifact as exc:
-        res.jobs.fail(job_id, {"code": "corrupt_artifact", "stage": stage,
-                               "detail": f"{exc}; it was set aside, submit the job again to recompute it"}, stage)
+        res.jobs.fail(
+            job_id,
+            {
+                "code": "corrupt_artifact",
+                "stage": stage,
+                "detail": f"{exc}; it was set aside, submit the job again to recompute it",
+            },
+            stage,
+        )
         raise Ignore()
     except StageWaitTimeout as exc:
         res.jobs.fail(job_id, {"code": "wait_timeout", "stage": stage, "detail": str(exc)}, stage)
@@ -254,20 +284,35 @@ def stage_body(task: StageTask, job_id: str, key: str, compute, last: bool = Fal
         res.jobs.fail(job_id, {"code": "missing_input", "stage": stage, "detail": str(exc)}, stage)
         raise Ignore()
     except MemoryError:
-        res.jobs.fail(job_id, {"code": "out_of_memory", "stage": stage,
-                               "detail": f"the {stage} stage ran out of memory; try a coarser grid"}, stage)
+        res.jobs.fail(
+            job_id,
+            {
+                "code": "out_of_memory",
+                "stage": stage,
+                "detail": f"the {stage} stage ran out of memory; try a coarser grid",
+            },
+            stage,
+        )
         raise Ignore()
     except TRANSIENT as exc:
         if task.request.retries < S.stage_retries:
             log.warning("job %s %s: transient error %r, retrying", job_id, stage, exc)
             res.redis.hincrby(res.jobs.key(job_id), f"{stage}.attempts", -1)
-            raise task.retry(exc=exc, countdown=min(2 ** task.request.retries, 30))
-        res.jobs.fail(job_id, {"code": "transient_error", "stage": stage,
-                               "detail": f"{type(exc).__name__}: {exc} (after {S.stage_retries} retries)"}, stage)
+            raise task.retry(exc=exc, countdown=min(2**task.request.retries, 30))
+        res.jobs.fail(
+            job_id,
+            {
+                "code": "transient_error",
+                "stage": stage,
+                "detail": f"{type(exc).__name__}: {exc} (after {S.stage_retries} retries)",
+            },
+            stage,
+        )
         raise Ignore()
     except Exception as exc:
-        res.jobs.fail(job_id, {"code": "internal_error", "stage": stage, "detail": f"{type(exc).__name__}: {exc}"},
-                      stage)
+        res.jobs.fail(
+            job_id, {"code": "internal_error", "stage": stage, "detail": f"{type(exc).__name__}: {exc}"}, stage
+        )
         raise
     if last:
         res.jobs.finish(job_id)
@@ -324,10 +369,8 @@ def eigensolve(self, job_id: str, grid_key: str, eigen_key: str, eigen: dict) ->
     stage_body(self, job_id, eigen_key, compute)
 
 
-@app.task(name=TASK_NAMES["segmentation"], bind=True, base=StageTask, stage="segmentation",
-          **_limits("segmentation"))
-def segmentation(self, job_id: str, grid_key: str, eigen_key: str, segmentation_key: str,
-                 segmentation: dict) -> None:
+@app.task(name=TASK_NAMES["segmentation"], bind=True, base=StageTask, stage="segmentation", **_limits("segmentation"))
+def segmentation(self, job_id: str, grid_key: str, eigen_key: str, segmentation_key: str, segmentation: dict) -> None:
     from volseg.pipeline import DensityResult, EigenResult, compute_segmentation
 
     sp = P.SegmentationParams.model_validate(segmentation)

@@ -29,7 +29,7 @@ def test_dockerfile_by_construction():
     ins = dockerfile_instructions()
     stages = [i for i, (w, _) in enumerate(ins) if w == "FROM"]
     assert len(stages) == 2, "build stage and runtime stage"
-    runtime = ins[stages[-1]:]
+    runtime = ins[stages[-1] :]
     for word, rest in ins:
         if word == "COPY" and "--from=" not in rest:
             *sources, _dest = shlex.split(rest)

@@ -29,8 +29,12 @@ def curl_blocks() -> list[str]:
 @pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
 def test_curl_examples_run_as_documented(service, tmp_path: Path):
     script = "set -euo pipefail\n" + "\n".join(curl_blocks())
-    env = dict(os.environ, VOLSEG=service.url, PYTHONPATH=str(live.REPO),
-               PATH=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
+    env = dict(
+        os.environ,
+        VOLSEG=service.url,
+        PYTHONPATH=str(live.REPO),
+        PATH=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]),
+    )
     proc = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, f"stdout:\n{proc.stdout[-4000:]}\nstderr:\n{proc.stderr[-4000:]}"
     assert "succeeded" in proc.stdout

@@ -88,8 +88,11 @@ def test_identical_job_is_fully_cached(client, dumbbell, dumbbell_cloud, first_j
     import json
 
     data, _ = dumbbell
-    r = client.post("/v1/jobs", files={"cloud": ("dumbbell.ply", data, "application/octet-stream")},
-                    data={"spec": json.dumps(live.SMALL_SPEC)})
+    r = client.post(
+        "/v1/jobs",
+        files={"cloud": ("dumbbell.ply", data, "application/octet-stream")},
+        data={"spec": json.dumps(live.SMALL_SPEC)},
+    )
     assert r.status_code == 202, r.text
     assert r.json()["cloud_id"] == dumbbell_cloud["id"]
     job, _ = live.wait_job(client, r.json()["id"])

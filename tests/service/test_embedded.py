@@ -23,8 +23,11 @@ def test_embedded_serve_runs_a_job(embedded_service):
         ready = c.get("/readyz").json()
         assert ready["broker"] == "embedded" and ready["workers"]
         data, pts = live.dumbbell_ply(1200, seed=21)
-        r = c.post("/v1/jobs", files={"cloud": ("small.ply", data)},
-                   data={"spec": '{"grid": {"spacing_factor": 1.5}, "eigen": {"k": 4}}'})
+        r = c.post(
+            "/v1/jobs",
+            files={"cloud": ("small.ply", data)},
+            data={"spec": '{"grid": {"spacing_factor": 1.5}, "eigen": {"k": 4}}'},
+        )
         assert r.status_code == 202, r.text
         job, _ = live.wait_job(c, r.json()["id"])
         assert job["status"] == "succeeded", job

@@ -63,8 +63,9 @@ def test_unknown_route_and_method(client):
     ],
 )
 def test_bad_spec_is_422_naming_the_field(client, dumbbell_cloud, spec, field):
-    body = problem(client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": spec}), 422,
-                   "validation_error")
+    body = problem(
+        client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": spec}), 422, "validation_error"
+    )
     fields = [e["field"] for e in body["errors"]]
     assert any(f == field or f.startswith(field + ".") for f in fields), fields
     assert body["detail"].startswith(fields[0])
@@ -92,13 +93,19 @@ def test_bad_job_body(client):
 
 def test_unsupported_format_is_415(client, dumbbell):
     data, _ = dumbbell
-    problem(client.post("/v1/clouds?format=las", content=data, headers={"Content-Type": "application/octet-stream"}),
-            415, "unsupported_format")
+    problem(
+        client.post("/v1/clouds?format=las", content=data, headers={"Content-Type": "application/octet-stream"}),
+        415,
+        "unsupported_format",
+    )
     problem(client.post("/v1/clouds", files={"file": ("scan.las", data)}), 415, "unsupported_format")
-    problem(client.post("/v1/clouds", content=b"\x89PNG\r\n\x1a\n" + bytes(100),
-                        headers={"Content-Type": "image/png"}), 415)
-    problem(client.post("/v1/clouds", content=bytes(range(256)) * 4,
-                        headers={"Content-Type": "application/octet-stream"}), 415)
+    problem(
+        client.post("/v1/clouds", content=b"\x89PNG\r\n\x1a\n" + bytes(100), headers={"Content-Type": "image/png"}), 415
+    )
+    problem(
+        client.post("/v1/clouds", content=bytes(range(256)) * 4, headers={"Content-Type": "application/octet-stream"}),
+        415,
+    )
 
 
 def test_too_large_is_413(client, service):
@@ -112,8 +119,10 @@ def test_too_large_is_413(client, service):
 
     problem(client.post("/v1/clouds?format=xyz", content=chunks(), headers={"Content-Type": "text/plain"}), 413)
     # a header announcing more points than VOLSEG_MAX_POINTS
-    header = f"ply\nformat ascii 1.0\nelement vertex {MAX_POINTS + 1}\nproperty float x\nproperty float y\n" \
-             "property float z\nend_header\n0 0 0\n"
+    header = (
+        f"ply\nformat ascii 1.0\nelement vertex {MAX_POINTS + 1}\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n"
+    )
     problem(client.post("/v1/clouds", files={"file": ("big.ply", header.encode())}), 413, "limit_exceeded")
 
 
@@ -123,17 +132,20 @@ def test_malformed_cloud_is_400_or_422(client, dumbbell):
     body = problem(client.post("/v1/clouds", files={"file": ("cut.ply", truncated)}), 400, "parse_error")
     assert body["detail"]
     problem(client.post("/v1/clouds", files={"file": ("empty.ply", b"")}), 400)
-    problem(client.post("/v1/clouds?format=xyz", content=b"1 2 3\n4 5\n", headers={"Content-Type": "text/plain"}),
-            400)
+    problem(client.post("/v1/clouds?format=xyz", content=b"1 2 3\n4 5\n", headers={"Content-Type": "text/plain"}), 400)
     nan = b"0 0 0\n1 1 1\nnan 0 0\n"
     problem(client.post("/v1/clouds?format=xyz", content=nan, headers={"Content-Type": "text/plain"}), 422)
     rng = np.random.default_rng(0)
     flat = np.c_[rng.random((50, 2)), np.zeros(50)]
     text = "\n".join(" ".join(map(str, row)) for row in flat).encode()
-    problem(client.post("/v1/clouds?format=xyz", content=text, headers={"Content-Type": "text/plain"}), 422,
-            "degenerate_input")
-    r = client.post("/v1/clouds", headers={"Content-Type": "multipart/form-data; boundary=xyz"},
-                    content=b"--xyz\r\nbroken")
+    problem(
+        client.post("/v1/clouds?format=xyz", content=text, headers={"Content-Type": "text/plain"}),
+        422,
+        "degenerate_input",
+    )
+    r = client.post(
+        "/v1/clouds", headers={"Content-Type": "multipart/form-data; boundary=xyz"}, content=b"--xyz\r\nbroken"
+    )
     problem(r, r.status_code)
     assert r.status_code in (400, 422)
 
@@ -144,15 +156,22 @@ def test_results_of_an_unfinished_job_are_409(client, service):
     from worker.celery_app import broker_url
     from service.settings import Settings
 
-    s = Settings(redis_url=service.env.get("VOLSEG_REDIS_URL"), embedded_dir=service.env["VOLSEG_EMBEDDED_DIR"],
-                 key_prefix=service.env["VOLSEG_KEY_PREFIX"])
+    s = Settings(
+        redis_url=service.env.get("VOLSEG_REDIS_URL"),
+        embedded_dir=service.env["VOLSEG_EMBEDDED_DIR"],
+        key_prefix=service.env["VOLSEG_KEY_PREFIX"],
+    )
     jobs = JobStore(redis_client(broker_url(s)), s.key_prefix)
     jid = new_job_id()
-    jobs.create(jid, "0" * 64, '{"segmentation": {"regions": 2}}', {"grid": "0" * 64, "eigen": "0" * 64,
-                                                                    "segmentation": "0" * 64})
+    jobs.create(
+        jid,
+        "0" * 64,
+        '{"segmentation": {"regions": 2}}',
+        {"grid": "0" * 64, "eigen": "0" * 64, "segmentation": "0" * 64},
+    )
     try:
         for path in ("labels", "labels.ply", "eigenvalues", "eigenfunctions/1", "eigenfunctions/1/points"):
-            body = problem(client.get(f"/v1/jobs/{jid}/{path}"), 409, "not_ready")
+            problem(client.get(f"/v1/jobs/{jid}/{path}"), 409, "not_ready")
     finally:
         jobs.delete(jid)
 
@@ -176,8 +195,9 @@ def test_cors_is_closed_unless_configured(client, tmp_path):
     from service.app import create_app
     from service.settings import Settings
 
-    app = create_app(Settings(redis_url="redis://127.0.0.1:1/0", store=tmp_path / "store",
-                              cors_origins=["http://ok.example"]))
+    app = create_app(
+        Settings(redis_url="redis://127.0.0.1:1/0", store=tmp_path / "store", cors_origins=["http://ok.example"])
+    )
     with TestClient(app) as tc:
         r = tc.options("/v1/jobs", headers={"Origin": "http://ok.example", "Access-Control-Request-Method": "POST"})
         assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "http://ok.example"

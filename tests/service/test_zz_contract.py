@@ -16,16 +16,18 @@ import subprocess
 import sys
 from pathlib import Path
 
-CHECKS = ",".join([
-    "not_a_server_error",
-    "status_code_conformance",
-    "content_type_conformance",
-    "response_headers_conformance",
-    "response_schema_conformance",
-    "negative_data_rejection",
-    "unsupported_method",
-    "allow_header_conformance",
-])
+CHECKS = ",".join(
+    [
+        "not_a_server_error",
+        "status_code_conformance",
+        "content_type_conformance",
+        "response_headers_conformance",
+        "response_schema_conformance",
+        "negative_data_rejection",
+        "unsupported_method",
+        "allow_header_conformance",
+    ]
+)
 MAX_EXAMPLES = int(os.environ.get("VOLSEG_SCHEMATHESIS_EXAMPLES", "25"))
 
 
@@ -34,21 +36,35 @@ def _schemathesis(service, tmp_path: Path, config_text: str, mode: str) -> str:
     config.write_text(config_text)
     exe = Path(sys.executable).with_name("schemathesis")
     cmd = [
-        str(exe), "--config-file", str(config), "--no-color", "run", f"{service.url}/openapi.json",
-        "--checks", CHECKS,
-        "--phases", "examples,coverage,fuzzing",
-        "--mode", mode,
-        "--max-examples", str(MAX_EXAMPLES),
-        "--workers", "1",
-        "--seed", "20250101",
-        "--request-timeout", "30",
-        "--generation-database", "none",
-        "--suppress-health-check", "all",
+        str(exe),
+        "--config-file",
+        str(config),
+        "--no-color",
+        "run",
+        f"{service.url}/openapi.json",
+        "--checks",
+        CHECKS,
+        "--phases",
+        "examples,coverage,fuzzing",
+        "--mode",
+        mode,
+        "--max-examples",
+        str(MAX_EXAMPLES),
+        "--workers",
+        "1",
+        "--seed",
+        "20250101",
+        "--request-timeout",
+        "30",
+        "--generation-database",
+        "none",
+        "--suppress-health-check",
+        "all",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, f"schemathesis ({mode}) failed (rc={proc.returncode}):\n{out[-12000:]}"
-    summary = out[out.rfind("SUMMARY"):] if "SUMMARY" in out else out[-4000:]
+    summary = out[out.rfind("SUMMARY") :] if "SUMMARY" in out else out[-4000:]
     assert "generated" in summary, summary
     print(summary)
     return summary

@@ -57,5 +57,10 @@ def services(worker):
     env = worker.env
     s = Settings(redis_url=env["VOLSEG_REDIS_URL"], store=env["VOLSEG_STORE"], key_prefix=env["VOLSEG_KEY_PREFIX"])
     r = redis_client(s.redis_url)
-    return Services(settings=s, store=ArtifactStore(s.store_path), jobs=JobStore(r, s.key_prefix, s.job_ttl),
-                    redis=r, celery=make_celery(s))
+    return Services(
+        settings=s,
+        store=ArtifactStore(s.store_path),
+        jobs=JobStore(r, s.key_prefix, s.job_ttl),
+        redis=r,
+        celery=make_celery(s),
+    )

@@ -41,8 +41,11 @@ def test_celery_is_configured_for_long_cpu_bound_json_only_work(services):
     assert {q.name for q in c.task_queues} == set(STAGES)
     from worker import tasks
 
-    for stage, task in (("density", tasks.density), ("eigensolve", tasks.eigensolve),
-                        ("segmentation", tasks.segmentation)):
+    for stage, task in (
+        ("density", tasks.density),
+        ("eigensolve", tasks.eigensolve),
+        ("segmentation", tasks.segmentation),
+    ):
         assert task.soft_time_limit == s.soft_time_limit(stage) < task.time_limit == s.time_limit(stage)
         assert task.acks_late and c.task_routes[task.name]["queue"] == stage
 
@@ -84,8 +87,9 @@ def test_a_pickled_message_is_refused(worker, services):
     cid = _cloud(services, seed=13, n=600)
     spec = Spec()
     job_id = new_job_id()
-    services.jobs.create(job_id, cid, spec.canonical_json(), {"grid": "0" * 64, "eigen": "0" * 64,
-                                                              "segmentation": "0" * 64})
+    services.jobs.create(
+        job_id, cid, spec.canonical_json(), {"grid": "0" * 64, "eigen": "0" * 64, "segmentation": "0" * 64}
+    )
     evil = make_celery(services.settings)
     evil.conf.task_serializer = "pickle"
     evil.conf.accept_content = ["pickle", "json"]
@@ -93,8 +97,9 @@ def test_a_pickled_message_is_refused(worker, services):
 
     gk = grid_key(cid, spec.density, spec.grid)
     dump = spec.model_dump(mode="json")
-    evil.send_task("volseg.density", args=(job_id, cid, gk, dump["density"], dump["grid"]), queue="density",
-                   serializer="pickle")
+    evil.send_task(
+        "volseg.density", args=(job_id, cid, gk, dump["density"], dump["grid"]), queue="density", serializer="pickle"
+    )
     time.sleep(3.0)
     rec = services.jobs.get(job_id)
     assert rec.status == "queued" and rec.started_at is None, rec
@@ -142,5 +147,6 @@ def test_stage_tasks_refuse_keys_that_do_not_match_their_parameters(worker, serv
     services.celery.send_task(f"volseg.{stage}", args=args, queue=stage)
     rec = _wait(services, job_id, timeout=30)
     assert rec.status == "failed" and rec.error["code"] == "bad_message", rec.error
-    assert not services.store.exists({"density": "grid", "eigensolve": "eigen",
-                                      "segmentation": "segmentation"}[stage], bogus)
+    assert not services.store.exists(
+        {"density": "grid", "eigensolve": "eigen", "segmentation": "segmentation"}[stage], bogus
+    )
