@@ -198,10 +198,28 @@ def solve_eigenpairs(
     k = min(params.k, n - 1)
     if k < 2:
         raise NumericalError(f"only {n} unknowns: too few for {params.k} eigenpairs", where="grid")
-    solver = params.solver
-    if solver == "auto":
-        backends = direct_backends()
-        solver = f"arpack-{backends[0]}" if backends and n <= DIRECT_LIMIT else "lobpcg-amg"
+    if params.solver != "auto":
+        return _solve_with(params.solver, stiffness, mass, params, k, progress)
+    # 'auto': the fastest sound candidate; if it fails (a factorisation refused, no
+    # convergence), the next one — a job should not fail because one backend did.
+    candidates = [f"arpack-{b}" for b in direct_backends()] if n <= DIRECT_LIMIT else []
+    candidates += ["lobpcg-amg", "scipy"] if n > DIRECT_LIMIT else ["scipy"]
+    failures = []
+    for solver in candidates:
+        try:
+            vals, vecs, info = _solve_with(solver, stiffness, mass, params, k, progress)
+        except Exception as exc:  # noqa: BLE001 - any backend failure moves on to the next
+            log.warning("eigensolver %s failed (%s); trying the next one", solver, exc)
+            failures.append(f"{solver}: {exc}")
+            continue
+        info["fallbacks"] = failures
+        return vals, vecs, info
+    raise NumericalError("every eigensolver failed: " + "; ".join(failures))
+
+
+def _solve_with(solver, stiffness, mass, params, k, progress):
+    """One named solver (see module doc); raises on failure."""
+    n = stiffness.shape[0]
     shift = _shift(stiffness, mass)
     shifted = (stiffness + shift * mass).tocsr()
     t0 = time.perf_counter()

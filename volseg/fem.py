@@ -225,32 +225,51 @@ def _active_cells(phi: np.ndarray, grid: Grid, n_gauss: int) -> QuadratureData:
     return QuadratureData(np.concatenate(cells), np.concatenate(ws), np.concatenate(ns))
 
 
+def _upper_pairs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Local pairs (a, b) with a ≤ b: first index, flat pair index, stencil slot.
+
+    Local matrices are symmetric, so only these 2,080 of the 4,096 pairs are
+    computed; a < b in C order means b's node lies at a lexicographically positive
+    offset from a's, i.e. in the upper half of the 343 stencil slots (> 171).
+    """
+    offs3 = local_offsets()
+    a, b = np.triu_indices(64)
+    delta = offs3[b] - offs3[a] + 3
+    slot = (delta[:, 0] * 7 + delta[:, 1]) * 7 + delta[:, 2]
+    return a, a * 64 + b, slot
+
+
+_CENTRE_SLOT = 171  # offset (0, 0, 0)
+
+
 @lru_cache(maxsize=4)
 def _pair_tables(n_gauss: int, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Products of local basis functions at the Gauss points, one column per pair (a, b).
+    """Products of local basis functions at the Gauss points, one column per pair a ≤ b.
 
-    Returns ``mass (Q, 4096)`` with ``B_a B_b`` and ``stiff (7Q, 4096)`` whose first Q
+    Returns ``mass (Q, 2080)`` with ``B_a B_b`` and ``stiff (7Q, 2080)`` whose first Q
     rows hold ``∇B_a·∇B_b`` and the next 6Q rows the products ``∂_d B_a ∂_e B_b``
     (symmetrised, d ≤ e) that the normal term ``(n·∇B_a)(n·∇B_b)`` is made of.
     """
     _, values, grads = cell_tables(n_gauss)
+    _, pair, _ = _upper_pairs()
     g = grads / h
-    mass = np.einsum("aq,bq->qab", values, values).reshape(values.shape[1], -1)
-    full = np.einsum("daq,dbq->qab", g, g).reshape(values.shape[1], -1)
+    q = values.shape[1]
+    mass = np.einsum("aq,bq->qab", values, values).reshape(q, -1)[:, pair]
+    full = np.einsum("daq,dbq->qab", g, g).reshape(q, -1)[:, pair]
     pairs = []
     for d, e in _NORMAL_PAIRS:
         p = np.einsum("aq,bq->qab", g[d], g[e])
         if d != e:
             p = p + np.einsum("aq,bq->qab", g[e], g[d])
-        pairs.append(p.reshape(values.shape[1], -1))
-    return mass, np.concatenate([full] + pairs)
+        pairs.append(p.reshape(q, -1)[:, pair])
+    return np.ascontiguousarray(mass), np.ascontiguousarray(np.concatenate([full] + pairs))
 
 
 _NORMAL_PAIRS = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
 
 
 def _local_matrices(quad: QuadratureData, sl: slice, n_gauss: int, h: float, eps: float):
-    """Local mass and stiffness matrices of a chunk of cells, each (c, 4096).
+    """Upper triangles of the local mass and stiffness matrices of a chunk, each (c, 2080).
 
     One matrix product each: the Gauss weights (and weighted normal products) of the
     cells times the pair tables of :func:`_pair_tables`.
@@ -262,75 +281,131 @@ def _local_matrices(quad: QuadratureData, sl: slice, n_gauss: int, h: float, eps
     return w @ mass_t, np.concatenate(coeff, axis=1) @ stiff_t
 
 
-def _assemble_stencils(quad: QuadratureData, all_index: np.ndarray, grid: Grid, n_gauss: int, eps: float):
-    """Sum the local matrices into (n_all, 343) arrays: entry (row, offset)."""
-    n_all = all_index.shape[0]
-    offs3 = local_offsets()
-    offs = _flat_offsets(offs3, grid.shape)
-    delta = offs3[None, :, :] - offs3[:, None, :] + 3  # (64, 64, 3) in 0..6
-    slot = (delta[..., 0] * 7 + delta[..., 1]) * 7 + delta[..., 2]  # (64, 64)
+class _Lookup:
+    """Flat grid index → position in ``all_index`` (−1 if absent), on a grid padded by 3.
+
+    A dense table instead of ``searchsorted``: one gather per query, and every
+    stencil neighbour of a B-spline exists in the padded grid.
+    """
+
+    PAD = 3
+
+    def __init__(self, all_index: np.ndarray, grid: Grid):
+        self.shape = tuple(s + 2 * self.PAD for s in grid.shape)
+        self.grid_shape = grid.shape
+        self.table = np.full(int(np.prod(self.shape)), -1, dtype=np.int64)
+        self.all_padded = self.padded(all_index)
+        self.table[self.all_padded] = np.arange(all_index.shape[0])
+
+    def padded(self, flat: np.ndarray) -> np.ndarray:
+        ijk = np.unravel_index(flat, self.grid_shape)
+        return np.ravel_multi_index(tuple(c + self.PAD for c in ijk), self.shape)
+
+    def offsets(self, offsets3: np.ndarray) -> np.ndarray:
+        return _flat_offsets(offsets3, self.shape)
+
+
+def _assemble_stencils(quad: QuadratureData, lookup: _Lookup, n_all: int, n_gauss: int, h: float, eps: float):
+    """Sum the local matrices into (n_all, 343) arrays: entry (row, offset), upper half only.
+
+    Slots below the centre are filled by :func:`_mirror` (the matrices are symmetric).
+    """
+    offs = lookup.offsets(local_offsets())
+    a_of_pair, _, slot = _upper_pairs()
     stencils = [np.zeros(n_all * 343) for _ in range(2)]
+    cells = lookup.padded(quad.cells)
     for start in range(0, quad.cells.shape[0], _CHUNK_CELLS):
         sl = slice(start, start + _CHUNK_CELLS)
-        rows = np.searchsorted(all_index, quad.cells[sl, None] + offs[None, :])  # (c, 64)
+        rows = lookup.table[cells[sl, None] + offs[None, :]]  # (c, 64)
         r0 = int(rows.min())
         r1 = int(rows.max()) + 1
-        target = (((rows - r0) * 343)[:, :, None] + slot[None]).ravel()
-        for s, local in zip(stencils, _local_matrices(quad, sl, n_gauss, grid.spacing, eps)):
+        # np.take is several times faster than fancy indexing for this gather
+        target = np.take((rows - r0) * 343, a_of_pair, axis=1)
+        target += slot[None, :]
+        target = target.ravel()
+        for s, local in zip(stencils, _local_matrices(quad, sl, n_gauss, h, eps)):
             s[r0 * 343 : r1 * 343] += np.bincount(target, weights=local.ravel(), minlength=(r1 - r0) * 343)
     return [s.reshape(n_all, 343) for s in stencils]
 
 
-def _stencil_columns(all_index: np.ndarray, grid: Grid) -> np.ndarray:
-    """(n_all, 343) index into ``all_index`` of each stencil neighbour, −1 if absent."""
-    d = _flat_offsets(_stencil_offsets(), grid.shape)
-    target = all_index[:, None] + d[None, :]
-    pos = np.searchsorted(all_index, target)
-    pos_c = np.minimum(pos, all_index.shape[0] - 1)
-    return np.where(all_index[pos_c] == target, pos_c, -1)
+def _stencil_columns(lookup: _Lookup, rows: np.ndarray | None = None, upper: bool = False) -> np.ndarray:
+    """Index into ``all_index`` of each stencil neighbour of ``rows`` (all if None), −1 if absent.
+
+    ``upper``: only the 172 slots from the centre on, (n, 172); else all 343.
+    """
+    d = lookup.offsets(_stencil_offsets())
+    if upper:
+        d = d[_CENTRE_SLOT:]
+    base = lookup.all_padded if rows is None else lookup.all_padded[rows]
+    return lookup.table[base[:, None] + d[None, :]]
 
 
-def _csr_from_stencil(values: np.ndarray, columns: np.ndarray, pattern: np.ndarray) -> sp.csr_matrix:
-    n = values.shape[0]
-    counts = pattern.sum(axis=1)
-    indptr = np.concatenate([[0], np.cumsum(counts)])
-    return sp.csr_matrix((values[pattern], columns[pattern].astype(np.int32), indptr), shape=(n, n))
+def _upper_csr(upper_values: np.ndarray, upper_columns: np.ndarray, pattern: np.ndarray) -> sp.csr_matrix:
+    """The upper triangle (diagonal included) of a stencil matrix as CSR."""
+    n = upper_values.shape[0]
+    indptr = np.concatenate([[0], np.cumsum(pattern.sum(axis=1))])
+    return sp.csr_matrix((upper_values[pattern], upper_columns[pattern].astype(np.int32), indptr), shape=(n, n))
 
 
-def _fold_targets(mass_stencil, columns, owner_mask) -> np.ndarray:
-    """For every B-spline, the index of the owner B-spline it overlaps most (−1: none)."""
-    cand = np.where((columns >= 0) & owner_mask[np.maximum(columns, 0)], mass_stencil, -np.inf)
+def _fold_targets(mass_stencil, lookup: _Lookup, rows: np.ndarray, owner_mask) -> np.ndarray:
+    """For each of ``rows``, the owner B-spline it overlaps most (largest C entry; −1: none).
+
+    ``mass_stencil`` holds the upper slots only; the lower ones are read from the
+    neighbour's upper slot (C is symmetric).
+    """
+    if rows.shape[0] == 0:
+        return np.empty(0, dtype=np.int64)
+    columns = _stencil_columns(lookup, rows)
+    lower = columns[:, :_CENTRE_SLOT]
+    values = np.empty(columns.shape)
+    values[:, _CENTRE_SLOT:] = mass_stencil[rows, _CENTRE_SLOT:]
+    values[:, :_CENTRE_SLOT] = mass_stencil[np.maximum(lower, 0), 342 - np.arange(_CENTRE_SLOT)[None, :]]
+    cand = np.where((columns >= 0) & owner_mask[np.maximum(columns, 0)] & (values > 0), values, -np.inf)
     best = np.argmax(cand, axis=1)
-    ok = np.isfinite(cand[np.arange(cand.shape[0]), best])
-    return np.where(ok, columns[np.arange(cand.shape[0]), best], -1)
+    pick = np.arange(rows.shape[0])
+    return np.where(np.isfinite(cand[pick, best]), columns[pick, best], -1)
 
 
-def _extension_matrix(all_index, omega_index, mass_stencil, columns, operator: str):
-    """Which B-splines are unknowns, and the matrix that expresses all in terms of them."""
+def _extension_matrix(all_index, omega_index, mass_stencil, lookup: _Lookup, operator: str):
+    """Which B-splines are unknowns, and the matrix that expresses all in terms of them.
+
+    Returns the extension E (n_all × n) with one 1 per kept row, the unknown of every
+    B-spline (−1 where dropped) and fold statistics.
+    """
     n_all = all_index.shape[0]
     inner = np.isin(all_index, omega_index)
-    diag = mass_stencil[:, 171]  # offset (0, 0, 0)
+    diag = mass_stencil[:, _CENTRE_SLOT]
     tiny = diag < TINY_MASS * np.median(diag[diag > 0])
-    if operator == "paper":
-        # eq. 14 literally: B-splines of nodes in Ω; the tiny ones would break the factor
-        owner = inner & ~tiny
-        target = np.where(owner, np.arange(n_all), -1)
-        folded_tiny = inner & tiny
-        target[folded_tiny] = _fold_targets(mass_stencil, columns, owner)[folded_tiny]
-    else:
-        owner = inner & ~tiny
-        target = np.where(owner, np.arange(n_all), _fold_targets(mass_stencil, columns, owner))
-        lonely = target < 0  # touches Ω but no inner neighbour: keep it as an unknown
-        if lonely.any():
-            owner = owner | lonely
-            target = np.where(owner, np.arange(n_all), _fold_targets(mass_stencil, columns, owner))
+    owner = inner & ~tiny
+    target = np.where(owner, np.arange(n_all), -1)
+    # 'paper': eq. 14 literally, B-splines of nodes in Ω, only the tiny ones folded (they
+    # would break the factor); 'volseg': every B-spline touching Ω, the outer ones folded
+    fold = np.flatnonzero(inner & tiny) if operator == "paper" else np.flatnonzero(~owner)
+    target[fold] = _fold_targets(mass_stencil, lookup, fold, owner)
+    if operator != "paper":
+        lonely = np.flatnonzero(target < 0)  # touches Ω but no inner neighbour: keep it as an unknown
+        if lonely.shape[0]:
+            owner[lonely] = True
+            target[lonely] = lonely
+            again = np.flatnonzero(~owner)
+            target[again] = _fold_targets(mass_stencil, lookup, again, owner)
     unknown_of = np.full(n_all, -1, dtype=np.int64)
     unknown_of[owner] = np.arange(int(owner.sum()))
     rows = np.flatnonzero(target >= 0)
-    cols = unknown_of[target[rows]]
-    ext = sp.csr_matrix((np.ones(rows.shape[0]), (rows, cols)), shape=(n_all, int(owner.sum())))
-    return ext, {"bsplines_touching": int(n_all), "bsplines_folded": int(((target >= 0) & ~owner).sum()),
-                 "bsplines_dropped": int((target < 0).sum())}
+    u = np.full(n_all, -1, dtype=np.int64)
+    u[rows] = unknown_of[target[rows]]
+    ext = sp.csr_matrix((np.ones(rows.shape[0]), (rows, u[rows])), shape=(n_all, int(owner.sum())))
+    stats = {"bsplines_touching": int(n_all), "bsplines_folded": int(((target >= 0) & ~owner).sum()),
+             "bsplines_dropped": int((target < 0).sum())}
+    return ext, u, stats
+
+
+def _fold(upper: sp.csr_matrix, ext: sp.csr_matrix, ext_t: sp.csr_matrix, diag: np.ndarray, u: np.ndarray):
+    """``Eᵀ K E`` from the upper triangle U of K: X + Xᵀ − EᵀDE with X = EᵀUE."""
+    x = (ext_t @ upper @ ext).tocsr()
+    kept = u >= 0
+    d = np.bincount(u[kept], weights=diag[kept], minlength=ext.shape[1])
+    return (x + x.T - sp.diags(d)).tocsr()
 
 
 def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -> FemSystem:
@@ -354,20 +429,19 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     offs = _flat_offsets(local_offsets(), grid.shape)
     all_index = np.unique((quad.cells[:, None] + offs[None, :]).ravel())
     t1 = time.perf_counter()
-    mass_s, stiff_s = _assemble_stencils(quad, all_index, grid, params.quadrature, eps)
+    lookup = _Lookup(all_index, grid)
+    mass_s, stiff_s = _assemble_stencils(quad, lookup, all_index.shape[0], params.quadrature, grid.spacing, eps)
     t2 = time.perf_counter()
-    columns = _stencil_columns(all_index, grid)
-    pattern = (columns >= 0) & (mass_s != 0)
     omega_index = np.flatnonzero(phi.ravel() >= 1.0)
-    ext, fold_stats = _extension_matrix(all_index, omega_index, mass_s, columns, params.operator)
-    mass_all = _csr_from_stencil(mass_s, columns, pattern)
-    stiff_all = _csr_from_stencil(stiff_s, columns, pattern)
+    ext, unknown, fold_stats = _extension_matrix(all_index, omega_index, mass_s, lookup, params.operator)
+    columns = _stencil_columns(lookup, upper=True)
+    del lookup
+    pattern = (columns >= 0) & (mass_s[:, _CENTRE_SLOT:] != 0)
     ext_t = ext.T.tocsr()
-    mass = (ext_t @ mass_all @ ext).tocsr()
-    stiffness = (ext_t @ stiff_all @ ext).tocsr()
-    # exact symmetry (round-off of the folded sums)
-    mass = ((mass + mass.T) * 0.5).tocsr()
-    stiffness = ((stiffness + stiffness.T) * 0.5).tocsr()
+    mass = _fold(_upper_csr(mass_s[:, _CENTRE_SLOT:], columns, pattern), ext, ext_t, mass_s[:, _CENTRE_SLOT], unknown)
+    stiffness = _fold(
+        _upper_csr(stiff_s[:, _CENTRE_SLOT:], columns, pattern), ext, ext_t, stiff_s[:, _CENTRE_SLOT], unknown
+    )
     t3 = time.perf_counter()
     stats = {
         "active_cells": int(quad.cells.shape[0]),
