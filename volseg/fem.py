@@ -167,12 +167,16 @@ class FemSystem:
         for start in range(0, q.cells.shape[0], _CHUNK_CELLS):
             sl = slice(start, start + _CHUNK_CELLS)
             coef = vol[q.cells[sl, None] + offs[None, :]]  # (c, 64, k)
-            grad = np.einsum("daq,cak->cqkd", grads, coef) / h  # (c, Q, k, 3)
-            total = np.einsum("cqkd,cqkd->cqk", grad, grad)
-            along = np.einsum("cqkd,cqd->cqk", grad, q.normals[sl]) ** 2
-            w = q.weights[sl][:, :, None]
-            normal += (w * along).sum(axis=(0, 1))
-            tangential += (w * (total - along)).sum(axis=(0, 1))
+            c = coef.shape[0]
+            flat = coef.transpose(0, 2, 1).reshape(c * k, 64)
+            # one GEMM per axis: ∂_d f at the Gauss points, (c, k, Q)
+            grad = [(flat @ grads[d]).reshape(c, k, -1) / h for d in range(3)]
+            n = q.normals[sl]
+            total = grad[0] ** 2 + grad[1] ** 2 + grad[2] ** 2
+            along = (grad[0] * n[:, None, :, 0] + grad[1] * n[:, None, :, 1] + grad[2] * n[:, None, :, 2]) ** 2
+            w = q.weights[sl][:, None, :]
+            normal += (w * along).sum(axis=(0, 2))
+            tangential += (w * (total - along)).sum(axis=(0, 2))
         return tangential, normal
 
     def tangential_fraction(self, vectors: np.ndarray, eigenvalues: np.ndarray | None = None) -> np.ndarray:
@@ -190,7 +194,7 @@ class FemSystem:
 def _gauss_point_field(coef_phi_flat, cells, offs, values, grads, h):
     block = coef_phi_flat[cells[:, None] + offs[None, :]]  # (c, 64)
     phi_q = block @ values  # (c, Q)
-    grad_q = np.einsum("ca,daq->cqd", block, grads) / h  # (c, Q, 3)
+    grad_q = np.stack([block @ grads[d] for d in range(3)], axis=-1) / h  # (c, Q, 3)
     return phi_q, grad_q
 
 

@@ -230,3 +230,13 @@ def test_explicit_b_changes_the_shape(dumbbell_base):
     thin = compute_density(pts, DensityParams(b=400.0))
     assert thick.stats["nodes_in_omega"] > thin.stats["nodes_in_omega"]
     assert thick.b == 100.0
+
+
+def test_gradient_energies_recombine_to_eigenvalues(small_system):
+    # energies computed at the Gauss points, independently of the assembled matrix:
+    # fᵀ M f = tangential + ε normal must equal λ for C-normalised eigenvectors
+    vals, vecs, _ = solve_eigenpairs(small_system.stiffness, small_system.mass, EigenParams(k=6))
+    tangential, normal = small_system.gradient_energies(vecs)
+    np.testing.assert_allclose(tangential[1:] + small_system.normal_weight * normal[1:], vals[1:], rtol=1e-8)
+    frac = small_system.tangential_fraction(vecs)
+    assert np.isnan(frac[0]) and ((frac[1:] > 0) & (frac[1:] < 1)).all()
