@@ -234,7 +234,7 @@ def _solve_with(solver, stiffness, mass, params, k, progress):
             vals, vecs, iterations = _lobpcg_deflated(stiffness, mass, k, factor.solve, params.tol, progress)
         else:
             op = sla.LinearOperator((n, n), matvec=factor.solve, dtype=np.float64)
-            vals, vecs = sla.eigsh(stiffness, k=k, M=mass, sigma=-shift, which="LM", OPinv=op, tol=params.tol * 1e-2)
+            vals, vecs = sla.eigsh(stiffness, k=k, M=mass, sigma=-shift, which="LM", OPinv=op, tol=params.tol)
     elif solver == "lobpcg-amg":
         import pyamg
 

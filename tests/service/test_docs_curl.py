@@ -16,19 +16,20 @@ import pytest
 
 import volseg_test_live as live  # noqa: E402  (loaded by tests/service/conftest.py)
 
-DOC = live.REPO / "docs" / "service.md"
+DOCS = [live.REPO / "docs" / "service.md", live.REPO / "README.md"]
 
 
-def curl_blocks() -> list[str]:
-    text = DOC.read_text()
+def curl_blocks(doc: Path) -> list[str]:
+    text = doc.read_text()
     blocks = re.findall(r"<!-- curl-example -->\s*```bash\n(.*?)```", text, flags=re.S)
-    assert len(blocks) >= 4, "docs/service.md lost its curl examples"
+    assert len(blocks) >= 4, f"{doc.name} lost its curl examples"
     return blocks
 
 
 @pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
-def test_curl_examples_run_as_documented(service, tmp_path: Path):
-    script = "set -euo pipefail\n" + "\n".join(curl_blocks())
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def test_curl_examples_run_as_documented(service, tmp_path: Path, doc: Path):
+    script = "set -euo pipefail\n" + "\n".join(curl_blocks(doc))
     env = dict(
         os.environ,
         VOLSEG=service.url,
