@@ -34,6 +34,7 @@ RUNGS = {
     "bunny-40k": (str(SHARED / "models/bunny_stanford/bun_zipper.ply"), 1.1),
     "bunny": (str(SHARED / "models/bunny_stanford/bun_zipper.ply"), None),
     "horse": (str(SHARED / "models/horse/horse_cyberware.ply"), None),
+    "horse-200k": (str(SHARED / "models/horse/horse_cyberware.ply"), 0.7),
 }
 DEFAULT = ["dumbbell-2k", "sphere-6k", "bunny-res2", "bunny-40k"]
 
