@@ -35,10 +35,12 @@ Basis (``EigenParams.operator``)
     to spoil the factorisation.
 
 Assembly
-    Vectorised: the 64×64 local matrices of a chunk of cells are batched matrix
-    products of the basis tables with the Gauss weights, and are summed into a
-    node-by-stencil array (343 offsets, ``numpy.bincount``), from which the CSR
-    matrices are built in one go.  No Python loop over cells.
+    Vectorised: the upper triangles of the 64×64 local matrices of a chunk of cells
+    are matrix products of the Gauss weights with tables of basis-function products,
+    summed into a node-by-offset array (the 172 offsets from the centre on of the
+    7×7×7 stencil, ``numpy.bincount``), from which the upper triangle U is built as
+    CSR in one go and folded as ``EᵀKE = X + Xᵀ − EᵀDE``, ``X = EᵀUE``.  No Python
+    loop over cells.
 """
 
 from __future__ import annotations
@@ -244,6 +246,7 @@ def _upper_pairs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 _CENTRE_SLOT = 171  # offset (0, 0, 0)
+_UPPER = 343 - _CENTRE_SLOT  # slots from the centre on
 
 
 @lru_cache(maxsize=4)
@@ -310,13 +313,13 @@ class _Lookup:
 
 
 def _assemble_stencils(quad: QuadratureData, lookup: _Lookup, n_all: int, n_gauss: int, h: float, eps: float):
-    """Sum the local matrices into (n_all, 343) arrays: entry (row, offset), upper half only.
-
-    Slots below the centre are filled by :func:`_mirror` (the matrices are symmetric).
+    """Sum the local matrices into (n_all, 172) arrays: entry (row, offset) for the offsets
+    from the centre on (slot − 171); the lower half follows by symmetry.
     """
     offs = lookup.offsets(local_offsets())
     a_of_pair, _, slot = _upper_pairs()
-    stencils = [np.zeros(n_all * 343) for _ in range(2)]
+    stencils = [np.zeros(n_all * _UPPER) for _ in range(2)]
+    slot = slot - _CENTRE_SLOT
     cells = lookup.padded(quad.cells)
     for start in range(0, quad.cells.shape[0], _CHUNK_CELLS):
         sl = slice(start, start + _CHUNK_CELLS)
@@ -324,12 +327,12 @@ def _assemble_stencils(quad: QuadratureData, lookup: _Lookup, n_all: int, n_gaus
         r0 = int(rows.min())
         r1 = int(rows.max()) + 1
         # np.take is several times faster than fancy indexing for this gather
-        target = np.take((rows - r0) * 343, a_of_pair, axis=1)
+        target = np.take((rows - r0) * _UPPER, a_of_pair, axis=1)
         target += slot[None, :]
         target = target.ravel()
         for s, local in zip(stencils, _local_matrices(quad, sl, n_gauss, h, eps)):
-            s[r0 * 343 : r1 * 343] += np.bincount(target, weights=local.ravel(), minlength=(r1 - r0) * 343)
-    return [s.reshape(n_all, 343) for s in stencils]
+            s[r0 * _UPPER : r1 * _UPPER] += np.bincount(target, weights=local.ravel(), minlength=(r1 - r0) * _UPPER)
+    return [s.reshape(n_all, _UPPER) for s in stencils]
 
 
 def _stencil_columns(lookup: _Lookup, rows: np.ndarray | None = None, upper: bool = False) -> np.ndarray:
@@ -354,16 +357,16 @@ def _upper_csr(upper_values: np.ndarray, upper_columns: np.ndarray, pattern: np.
 def _fold_targets(mass_stencil, lookup: _Lookup, rows: np.ndarray, owner_mask) -> np.ndarray:
     """For each of ``rows``, the owner B-spline it overlaps most (largest C entry; −1: none).
 
-    ``mass_stencil`` holds the upper slots only; the lower ones are read from the
-    neighbour's upper slot (C is symmetric).
+    ``mass_stencil`` holds the upper slots only (n_all, 172); the lower ones are read
+    from the neighbour's upper slot (C is symmetric).
     """
     if rows.shape[0] == 0:
         return np.empty(0, dtype=np.int64)
     columns = _stencil_columns(lookup, rows)
     lower = columns[:, :_CENTRE_SLOT]
     values = np.empty(columns.shape)
-    values[:, _CENTRE_SLOT:] = mass_stencil[rows, _CENTRE_SLOT:]
-    values[:, :_CENTRE_SLOT] = mass_stencil[np.maximum(lower, 0), 342 - np.arange(_CENTRE_SLOT)[None, :]]
+    values[:, _CENTRE_SLOT:] = mass_stencil[rows]
+    values[:, :_CENTRE_SLOT] = mass_stencil[np.maximum(lower, 0), _CENTRE_SLOT - np.arange(_CENTRE_SLOT)[None, :]]
     cand = np.where((columns >= 0) & owner_mask[np.maximum(columns, 0)] & (values > 0), values, -np.inf)
     best = np.argmax(cand, axis=1)
     pick = np.arange(rows.shape[0])
@@ -378,7 +381,7 @@ def _extension_matrix(all_index, omega_index, mass_stencil, lookup: _Lookup, ope
     """
     n_all = all_index.shape[0]
     inner = np.isin(all_index, omega_index)
-    diag = mass_stencil[:, _CENTRE_SLOT]
+    diag = mass_stencil[:, 0]
     tiny = diag < TINY_MASS * np.median(diag[diag > 0])
     owner = inner & ~tiny
     target = np.where(owner, np.arange(n_all), -1)
@@ -440,12 +443,12 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     ext, unknown, fold_stats = _extension_matrix(all_index, omega_index, mass_s, lookup, params.operator)
     columns = _stencil_columns(lookup, upper=True)
     del lookup
-    pattern = (columns >= 0) & (mass_s[:, _CENTRE_SLOT:] != 0)
+    pattern = (columns >= 0) & (mass_s != 0)
     ext_t = ext.T.tocsr()
-    mass = _fold(_upper_csr(mass_s[:, _CENTRE_SLOT:], columns, pattern), ext, ext_t, mass_s[:, _CENTRE_SLOT], unknown)
-    stiffness = _fold(
-        _upper_csr(stiff_s[:, _CENTRE_SLOT:], columns, pattern), ext, ext_t, stiff_s[:, _CENTRE_SLOT], unknown
-    )
+    mass = _fold(_upper_csr(mass_s, columns, pattern), ext, ext_t, mass_s[:, 0], unknown)
+    del mass_s
+    stiffness = _fold(_upper_csr(stiff_s, columns, pattern), ext, ext_t, stiff_s[:, 0], unknown)
+    del stiff_s
     t3 = time.perf_counter()
     stats = {
         "active_cells": int(quad.cells.shape[0]),
