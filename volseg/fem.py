@@ -18,9 +18,10 @@ Discretised with tensor-product cubic B-splines (:mod:`volseg.bspline`) this is
 Quadrature
     Gauss–Legendre with ``quadrature³`` points per cell, a point counting only where
     ``φ ≥ 1``.  φ and ∇φ at the Gauss points come from the interpolating cubic
-    spline of the node values (``scipy.ndimage.spline_filter``), i.e. from the same
-    B-splines as the basis; ``benchmarks/bench_eigen.py --phi-check`` measures the
-    difference to the Gaussian sum itself.
+    spline of ψ = log φ at the nodes (``scipy.ndimage.spline_filter``), i.e. from the
+    same B-splines as the basis, with φ = e^ψ and ∇φ = e^ψ ∇ψ.  The logarithm matters on
+    irregular samples, where φ spans ten orders of magnitude and a spline of φ itself
+    rings into spurious islands of Ω (see ``_active_cells``).
 
 Basis (``EigenParams.operator``)
     ``paper``: one B-spline per grid node inside Ω (eq. 14).  Near ∂Ω these do not
@@ -65,6 +66,8 @@ _CHUNK_CELLS = 2048
 #: B-splines of the 'paper' and 'full' bases whose mass-matrix diagonal is below
 #: this fraction of the median are folded into a neighbour (pitfall 3).
 TINY_MASS = 1e-8
+#: φ is clamped here before taking its logarithm (it is 0 beyond the Gaussians' cut-off).
+_PSI_FLOOR = 1e-12
 
 
 def _stencil_offsets() -> np.ndarray:
@@ -204,9 +207,16 @@ def _active_cells(phi: np.ndarray, grid: Grid, n_gauss: int) -> QuadratureData:
     """Cells with at least one Gauss point in Ω, with weights and normals there."""
     h = grid.spacing
     weights_q, values, grads = cell_tables(n_gauss)
-    coef_phi = ndimage.spline_filter(phi, order=3, mode="mirror")
-    # Σ c_j B_j ≤ max c_j, so a cell whose block of coefficients stays below 1 has no Gauss point in Ω
-    candidate = _block_max(coef_phi) >= 1.0
+    # Interpolate ψ = log φ, not φ: φ spans many orders of magnitude on irregular samples
+    # (a point with 4× the mean radius peaks at e^(b r²) ≈ 1e10), and the interpolating
+    # spline of such a peak rings far beyond 1 cells away, inventing islands of "Ω" with
+    # no node in Ω (a PSB model: 14,000 stray B-splines, a singular factor).  ψ is close
+    # to a quadratic near each point, which cubic splines follow closely.  Same Ω = {ψ ≥ 0},
+    # same level sets, and the weight ‖∇φ‖ = e^ψ ‖∇ψ‖.
+    psi = np.log(np.maximum(phi, _PSI_FLOOR))
+    coef_phi = ndimage.spline_filter(psi, order=3, mode="mirror")
+    # Σ c_j B_j ≤ max c_j, so a cell whose block of coefficients stays below 0 has no Gauss point in Ω
+    candidate = _block_max(coef_phi) >= 0.0
     candidate[[0, -1, -2], :, :] = False
     candidate[:, [0, -1, -2], :] = False
     candidate[:, :, [0, -1, -2]] = False
@@ -216,11 +226,11 @@ def _active_cells(phi: np.ndarray, grid: Grid, n_gauss: int) -> QuadratureData:
     cells, ws, ns = [], [], []
     for start in range(0, cand.shape[0], 4 * _CHUNK_CELLS):
         cc = cand[start : start + 4 * _CHUNK_CELLS]
-        phi_q, grad_q = _gauss_point_field(flat_c, cc, offs, values, grads, h)
-        inside = phi_q >= 1.0
+        psi_q, grad_q = _gauss_point_field(flat_c, cc, offs, values, grads, h)
+        inside = psi_q >= 0.0
         keep = inside.any(axis=1)
-        norm = np.linalg.norm(grad_q[keep], axis=2)
-        w = weights_q[None, :] * h**3 * norm * inside[keep]
+        norm = np.linalg.norm(grad_q[keep], axis=2)  # ‖∇ψ‖; ‖∇φ‖ = e^ψ ‖∇ψ‖
+        w = weights_q[None, :] * h**3 * np.exp(np.where(inside[keep], psi_q[keep], 0.0)) * norm * inside[keep]
         with np.errstate(invalid="ignore", divide="ignore"):
             n = np.where(norm[:, :, None] > 0, grad_q[keep] / norm[:, :, None], 0.0)
         cells.append(cc[keep])
