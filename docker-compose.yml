@@ -12,9 +12,14 @@ x-volseg: &volseg
     VOLSEG_LOG_LEVEL: info
   volumes:
     - store:/data/store
+  # read-only root: the store volume and the /tmp tmpfs are the only writable places
   read_only: true
   tmpfs:
     - /tmp
+  cap_drop:
+    - ALL
+  security_opt:
+    - no-new-privileges:true
   depends_on:
     redis:
       condition: service_healthy

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import email.message
 import io
 import json
@@ -21,9 +22,12 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
+from volseg.errors import DegenerateInput
 from volseg.params import Spec, eigen_key, grid_key, segmentation_key
 
+from . import limits
 from . import schemas as S
+from .auth import Client, client_of
 from .jobs import JobRecord, JobStore, new_job_id
 from .problems import Problem, ProblemDetail, spec_validation_error
 from .settings import STAGES, Settings
@@ -64,10 +68,13 @@ class Services:
     redis: redis.Redis
     celery: Celery
     broker_label: str = "redis"
+    #: Who sent the request (set per request by :func:`services`; None outside a request).
+    client: Client | None = None
 
 
 def services(request: Request) -> Services:
-    return request.app.state.services
+    """The app's services, carrying the request's client (so every route's lookups are scoped to it)."""
+    return dataclasses.replace(request.app.state.services, client=client_of(request))
 
 
 Svc = Annotated[Services, Depends(services)]
@@ -79,21 +86,32 @@ CloudId = Annotated[
 ]
 
 
-def _problems(*statuses: int) -> dict:
+def _problems(*statuses: int, auth: bool = True) -> dict:
+    """Problem responses of an operation; every /v1 operation may also answer 401 (API keys on)."""
     desc = {
         400: "Malformed request or cloud file.",
+        401: "An API key is required (`VOLSEG_API_KEYS` is set) and was missing or not valid.",
         404: "No such resource.",
         409: "The result is not available in the job's current state.",
         413: "Body or cloud too large.",
         415: "Unsupported media type or cloud format.",
-        422: "Invalid request (a field out of range, a degenerate cloud); the problem names the field.",
+        422: "Invalid request (a field out of range, a degenerate cloud, a job over a limit with its "
+        "`estimate`); the problem names the field or the limit.",
+        429: "The client already has `VOLSEG_MAX_ACTIVE_JOBS_PER_CLIENT` queued or running jobs; retry after "
+        "`Retry-After` seconds.",
         503: "Broker unreachable or no worker answering; retry after `Retry-After` seconds.",
     }
+    if auth:
+        statuses = tuple(sorted(set(statuses) | {401}))
     out = {}
     for s in statuses:
         entry = {"model": ProblemDetail, "description": desc[s]}
-        if s == 503:
+        if s in (429, 503):
             entry["headers"] = {"Retry-After": {"description": "Seconds to wait.", "schema": {"type": "string"}}}
+        if s == 401:
+            entry["headers"] = {
+                "WWW-Authenticate": {"description": '`Bearer realm="volseg"`', "schema": {"type": "string"}}
+            }
         out[s] = entry
     return out
 
@@ -122,7 +140,7 @@ def healthz() -> dict:
     operation_id="readyz",
     response_model=S.Ready,
     tags=["health"],
-    responses=_problems(503),
+    responses=_problems(503, auth=False),
     summary="Broker reachable and at least one worker answering",
 )
 def readyz(svc: Svc) -> dict:
@@ -174,8 +192,15 @@ def _cloud_view(cloud_id: str, meta: dict) -> dict:
     }
 
 
-def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | None) -> dict:
-    """Parse, validate and store a cloud; returns its description.  (Runs in a thread.)"""
+def _keys_on(svc: Services) -> bool:
+    return bool(svc.settings.api_keys)
+
+
+def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | None, owner: str | None = None) -> dict:
+    """Parse, validate and store a cloud; returns its description.  (Runs in a thread.)
+
+    With API keys on, ``owner`` is recorded as one of the clients that uploaded it.
+    """
     from volseg.io import cloud_id, read_cloud
 
     cloud = read_cloud(data, fmt, filename=filename, max_points=svc.settings.max_points)
@@ -184,7 +209,10 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
     except ImportError:  # pragma: no cover - the core always has it
         validate_points = None
     if validate_points is not None:
-        validate_points(cloud.points)
+        try:
+            validate_points(cloud.points)
+        except DegenerateInput as exc:
+            raise _explain_outliers(cloud.points, exc) from None
     cid = cloud_id(cloud.points)
     if not svc.store.exists("clouds", cid):
         arrays = {"points": np.ascontiguousarray(cloud.points, dtype=np.float64)}
@@ -205,8 +233,56 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
             "properties": names,
             "created_at": time.time(),
         }
-        svc.store.put("clouds", cid, arrays, meta)
+        try:
+            svc.store.put("clouds", cid, arrays, meta)
+        except OSError as exc:  # disk full, store unmounted: the infrastructure, not the client
+            raise Problem(
+                503,
+                f"the artifact store cannot be written ({exc.strerror or exc}); try again later",
+                code="store_unavailable",
+                headers={"Retry-After": "30"},
+            ) from None
+    if owner is not None and _keys_on(svc):
+        svc.jobs.add_cloud_owner(cid, owner)
     return _cloud_view(cid, svc.store.meta("clouds", cid))
+
+
+def _explain_outliers(points: np.ndarray, exc: Exception) -> Exception:
+    """A cloud "collinear" only because a few points lie absurdly far away: say so."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[0] < 12:
+        return exc
+    with np.errstate(all="ignore"):
+        dist = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+        scale = float(np.median(dist))
+        far = dist > 1e6 * scale if scale > 0 else np.zeros(len(pts), bool)
+    if not far.any() or far.sum() > 0.01 * len(pts):
+        return exc
+    from volseg.validate import validate_points
+
+    try:
+        validate_points(pts[~far])
+    except DegenerateInput:
+        return exc
+    i = int(np.argmax(dist))
+    return DegenerateInput(
+        f"{int(far.sum())} point(s) lie absurdly far from the rest: point {i} at "
+        f"{tuple(float(v) for v in pts[i])} is {dist[i] / scale:.3g} times the cloud's median distance from its "
+        f"centre, so the cloud looks {str(exc).split(' (')[0].replace('all points are ', '')} and no grid could "
+        "resolve it; remove the outliers",
+        where=f"point {i}",
+    )
+
+
+def _refuse_encoded(request: Request) -> None:
+    """Compressed request bodies are not accepted: a decompression bomb is never inflated."""
+    enc = (request.headers.get("content-encoding") or "").strip().lower()
+    if enc and enc != "identity":
+        raise Problem(
+            415,
+            f"compressed request bodies are not accepted (Content-Encoding: {enc[:40]}); send the file uncompressed",
+            code="unsupported_encoding",
+        )
 
 
 def _safe_name(name: str) -> str:
@@ -325,6 +401,7 @@ FilenameHint = Annotated[
     openapi_extra={"requestBody": _UPLOAD_BODY},
 )
 async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, filename: FilenameHint = None):
+    _refuse_encoded(request)
     if _media_type(request.headers.get("content-type")) == "multipart/form-data":
         form = await _form(request)
         try:
@@ -335,7 +412,7 @@ async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, fi
         fmt = format
     else:
         data, fmt, name = await _upload_from_request(request, format, filename, "file")
-    view = await run_in_threadpool(ingest_cloud, svc, data, fmt, name)
+    view = await run_in_threadpool(ingest_cloud, svc, data, fmt, name, client_of(request).owner)
     return JSONResponse(view, status_code=201, headers={"Location": view["links"]["self"]})
 
 
@@ -347,7 +424,9 @@ async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, fi
     summary="Describe a cloud",
     responses=_problems(404, 422),
 )
-def get_cloud(cloud_id: CloudId, svc: Svc) -> dict:
+def get_cloud(cloud_id: CloudId, svc: Svc, request: Request) -> dict:
+    if _keys_on(svc) and not svc.jobs.owns_cloud(cloud_id, client_of(request).owner):
+        raise Problem(404, f"no cloud {cloud_id}", code="not_found")
     try:
         return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
     except ArtifactNotFound:
@@ -379,6 +458,7 @@ def _job_view(rec: JobRecord) -> dict:
     return {
         "id": rec.id,
         "status": rec.status,
+        "estimate": rec.estimate,
         "progress": round(rec.progress, 6) if rec.status != "succeeded" else 1.0,
         "cloud_id": rec.cloud_id,
         "spec": rec.spec,
@@ -391,22 +471,122 @@ def _job_view(rec: JobRecord) -> dict:
     }
 
 
-def _job_or_404(svc: Services, job_id: str) -> JobRecord:
+def _job_or_404(svc: Services, job_id: str, client: Client | None = None) -> JobRecord:
+    """The job, or 404 — also when it belongs to another client (ids cannot be probed)."""
+    client = client or svc.client
     rec = svc.jobs.get(job_id)
-    if rec is None:
+    if rec is None or (client is not None and _keys_on(svc) and rec.owner != client.owner):
         raise Problem(404, f"no job {job_id}", code="not_found")
     return rec
 
 
-def enqueue(svc: Services, cloud_id: str, spec: Spec, filename: str | None = None) -> JobRecord:
-    """Create the job record and send its chain of stage tasks.  (Runs in a thread.)"""
+def _no_cloud(cloud_id: str) -> Problem:
+    return Problem(404, f"cloud_id: no cloud {cloud_id}; upload it first (POST /v1/clouds)", code="not_found")
+
+
+def check_estimate(svc: Services, cloud_id: str, spec: Spec) -> dict:
+    """The job's estimated size, memory and time; 422 with the estimate when one exceeds a limit.
+
+    (Runs in a thread, before anything is queued; see :mod:`service.limits`.)
+    """
+    gk = grid_key(cloud_id, spec.density, spec.grid)
+
+    def load_points():
+        try:
+            return svc.store.get("clouds", cloud_id, ["points"]).arrays["points"]
+        except ArtifactNotFound:
+            raise _no_cloud(cloud_id) from None
+        except CorruptArtifact as exc:
+            svc.store.quarantine("clouds", cloud_id)
+            raise Problem(
+                409, f"the stored copy of cloud {cloud_id} is damaged ({exc}); upload it again", code="result_gone"
+            ) from None
+
+    try:
+        g = limits.single_flight(
+            gk,
+            lambda: limits.grid_estimate_cached(
+                svc.redis, svc.settings.key_prefix, gk, load_points, spec.density, spec.grid
+            ),
+        )
+    except ValueError as exc:  # a cloud the estimate cannot size (validated clouds never are)
+        raise Problem(422, f"cloud {cloud_id} cannot be sized: {exc}", code="degenerate_input") from None
+    except ArithmeticError as exc:  # parameters so extreme that the sizes overflow: no worker could run it
+        raise Problem(
+            422,
+            f"the spec's parameters make the job impossible to size ({exc}); check spec.density and spec.grid",
+            code="limit_exceeded",
+        ) from None
+    est = limits.costs(g, spec.eigen, svc.settings)
+    problems = limits.violations(est, spec, svc.settings)
+    view = est.as_dict()
+    if problems:
+        raise Problem(
+            422,
+            "; ".join(problems) + " — use a coarser grid (spec.grid.spacing_factor, spacing or resolution)",
+            code="limit_exceeded",
+            estimate=view,
+            limits={
+                "grid_max_nodes": spec.grid.max_nodes,
+                "max_omega_nodes": svc.settings.max_omega_nodes,
+                "worker_memory_mb": svc.settings.worker_memory_mb,
+                "eigensolve_soft_time_limit": svc.settings.eigensolve_soft_time_limit,
+            },
+        )
+    return view
+
+
+def enqueue(
+    svc: Services,
+    cloud_id: str,
+    spec: Spec,
+    filename: str | None = None,
+    *,
+    client: Client | None = None,
+    estimate: dict | None = None,
+) -> JobRecord:
+    """Create the job record and send its chain of stage tasks.  (Runs in a thread.)
+
+    With ``client``, the job counts against its limit of live jobs (429 when over) and,
+    with API keys on, belongs to it.  The record exists before the chain is sent (a worker
+    may start at once), and is removed again if sending fails (the client gets a 503).
+    """
     if not svc.store.exists("clouds", cloud_id):
-        raise Problem(404, f"cloud_id: no cloud {cloud_id}; upload it first (POST /v1/clouds)", code="not_found")
+        raise _no_cloud(cloud_id)
     gk = grid_key(cloud_id, spec.density, spec.grid)
     ek = eigen_key(gk, spec.eigen)
     sk = segmentation_key(ek, spec.segmentation)
     job_id = new_job_id()
-    svc.jobs.create(job_id, cloud_id, spec.canonical_json(), {"grid": gk, "eigen": ek, "segmentation": sk}, filename)
+    owner = client.owner if (client is not None and _keys_on(svc)) else ""
+    svc.jobs.touch_artifacts([("clouds", cloud_id), ("grid", gk), ("eigen", ek), ("segmentation", sk)])
+    svc.jobs.create(
+        job_id,
+        cloud_id,
+        spec.canonical_json(),
+        {"grid": gk, "eigen": ek, "segmentation": sk},
+        filename,
+        owner=owner,
+        estimate=estimate,
+    )
+    limit = svc.settings.max_active_jobs_per_client
+    if client is not None:
+        try:
+            admitted, live = svc.jobs.admit(client.quota, job_id, limit)
+        except Exception:
+            svc.jobs.delete(job_id)
+            raise
+        if not admitted:
+            svc.jobs.delete(job_id)
+            raise Problem(
+                429,
+                f"this client already has {live} queued or running jobs, the limit "
+                "(VOLSEG_MAX_ACTIVE_JOBS_PER_CLIENT); wait for one to finish",
+                code="too_many_jobs",
+                headers={"Retry-After": "10"},
+            )
+    from celery.utils import uuid
+
+    task_ids = [uuid() for _ in STAGES]
     dump = spec.model_dump(mode="json")
     sigs = [
         svc.celery.signature(
@@ -414,28 +594,60 @@ def enqueue(svc: Services, cloud_id: str, spec: Spec, filename: str | None = Non
             args=(job_id, cloud_id, gk, dump["density"], dump["grid"]),
             immutable=True,
             queue="density",
+            task_id=task_ids[0],
         ),
         svc.celery.signature(
-            "volseg.eigensolve", args=(job_id, gk, ek, dump["eigen"]), immutable=True, queue="eigensolve"
+            "volseg.eigensolve",
+            args=(job_id, gk, ek, dump["eigen"]),
+            immutable=True,
+            queue="eigensolve",
+            task_id=task_ids[1],
         ),
         svc.celery.signature(
-            "volseg.segmentation", args=(job_id, gk, ek, sk, dump["segmentation"]), immutable=True, queue="segmentation"
+            "volseg.segmentation",
+            args=(job_id, gk, ek, sk, dump["segmentation"]),
+            immutable=True,
+            queue="segmentation",
+            task_id=task_ids[2],
         ),
     ]
     try:
+        svc.jobs.set_tasks(job_id, task_ids)  # known before any worker can start, for revoking and the GC
         result = chain(*sigs).apply_async()
     except Exception:
-        svc.jobs.delete(job_id)
+        try:  # the client gets a 503 and no job id: leave no record behind to wait for a message never sent
+            svc.jobs.delete(job_id)
+            if client is not None:
+                svc.jobs.release(client.quota, job_id)
+        except Exception:  # Redis is gone too: the GC marks the record lost later
+            pass
         raise
     ids = []
     node = result
     while node is not None:
         ids.append(node.id)
         node = node.parent
-    svc.jobs.set_tasks(job_id, list(reversed(ids)))
+    if list(reversed(ids)) != task_ids:  # pragma: no cover - Celery honours preset ids
+        svc.jobs.set_tasks(job_id, list(reversed(ids)))
     rec = svc.jobs.get(job_id)
     assert rec is not None
     return rec
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not JSON (RFC 8259 has no NaN or Infinity)")
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(f"the number {text[:30]} is out of range for a float")
+    return v
+
+
+def strict_json(text: str | bytes):
+    """``json.loads`` without Python's extensions: NaN, Infinity and overflowing numbers are refused."""
+    return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
 
 
 def _parse_spec_text(text: str | bytes | None, limit: int) -> Spec:
@@ -444,7 +656,7 @@ def _parse_spec_text(text: str | bytes | None, limit: int) -> Spec:
     if len(text) > limit:
         raise Problem(413, f"spec: more than {limit} bytes", code="too_large")
     try:
-        payload = json.loads(text)
+        payload = strict_json(text)
     except ValueError as exc:
         raise Problem(
             422,
@@ -491,11 +703,13 @@ _JOB_BODY = {
     summary="Submit a segmentation job",
     responses={
         202: {"headers": {"Location": {"description": "URL of the job.", "schema": {"type": "string"}}}},
-        **_problems(400, 404, 413, 415, 422, 503),
+        **_problems(400, 404, 409, 413, 415, 422, 429, 503),
     },
     openapi_extra={"requestBody": _JOB_BODY},
 )
 async def submit_job(request: Request, svc: Svc):
+    _refuse_encoded(request)
+    client = client_of(request)
     media = _media_type(request.headers.get("content-type"))
     filename = None
     if media == "multipart/form-data":
@@ -508,7 +722,7 @@ async def submit_job(request: Request, svc: Svc):
         finally:
             await form.close()
         spec = _parse_spec_text(spec_field, svc.settings.max_spec_bytes)
-        cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename)
+        cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename, client.owner)
         cloud_id = cloud["id"]
     elif media == "application/json" or media.endswith("+json") or media == "":
         declared = request.headers.get("content-length", "")
@@ -521,7 +735,7 @@ async def submit_job(request: Request, svc: Svc):
             )
         body = await _read_limited(request, svc.settings.max_spec_bytes)
         try:
-            payload = json.loads(body)
+            payload = strict_json(body)
         except ValueError as exc:
             raise Problem(
                 422,
@@ -536,13 +750,18 @@ async def submit_job(request: Request, svc: Svc):
         except ValidationError as exc:
             raise spec_validation_error(exc, (), "body") from None
         spec, cloud_id = sub.spec, sub.cloud_id
+        if _keys_on(svc) and not svc.jobs.owns_cloud(cloud_id, client.owner):
+            raise _no_cloud(cloud_id)
     else:
         raise Problem(
             415,
             f"unsupported media type {media!r}: send application/json or multipart/form-data",
             code="unsupported_media_type",
         )
-    rec = await run_in_threadpool(enqueue, svc, cloud_id, spec, filename)
+    if not svc.store.exists("clouds", cloud_id):
+        raise _no_cloud(cloud_id)
+    estimate = await run_in_threadpool(check_estimate, svc, cloud_id, spec)
+    rec = await run_in_threadpool(enqueue, svc, cloud_id, spec, filename, client=client, estimate=estimate)
     view = _job_view(rec)
     return JSONResponse(view, status_code=202, headers={"Location": view["links"]["self"]})
 
@@ -555,8 +774,10 @@ async def submit_job(request: Request, svc: Svc):
     summary="Status, progress and stages of a job",
     responses=_problems(404, 422, 503),
 )
-def get_job(job_id: JobId, svc: Svc) -> dict:
-    return _job_view(_job_or_404(svc, job_id))
+def get_job(job_id: JobId, svc: Svc, request: Request) -> JSONResponse:
+    # The hot path of every client's polling: the view is built to the schema (the contract tests
+    # check it), so it is sent as it is, without FastAPI validating it again against the model.
+    return JSONResponse(_job_view(_job_or_404(svc, job_id, client_of(request))))
 
 
 @router.delete(
@@ -571,8 +792,9 @@ def get_job(job_id: JobId, svc: Svc) -> dict:
     },
     status_code=200,
 )
-def delete_job(job_id: JobId, svc: Svc):
-    rec = _job_or_404(svc, job_id)
+def delete_job(job_id: JobId, svc: Svc, request: Request):
+    client = client_of(request)
+    rec = _job_or_404(svc, job_id, client)
     if rec.status in ("queued", "running"):
         if svc.jobs.cancel(job_id):
             for s in STAGES:
@@ -583,9 +805,9 @@ def delete_job(job_id: JobId, svc: Svc):
                     svc.celery.control.revoke(rec.tasks)
                 except Exception:  # the workers also check the record before every stage
                     pass
-            rec = _job_or_404(svc, job_id)
+            rec = _job_or_404(svc, job_id, client)
             return JSONResponse(_job_view(rec), status_code=200)
-        rec = _job_or_404(svc, job_id)  # finished meanwhile: fall through and remove it
+        rec = _job_or_404(svc, job_id, client)  # finished meanwhile: fall through and remove it
     svc.jobs.delete(job_id)
     return Response(status_code=204)
 
@@ -641,10 +863,10 @@ def _npy_bytes(array: np.ndarray) -> bytes:
         **_problems(404, 409, 422, 503),
     },
 )
-def get_labels(job_id: JobId, svc: Svc, format: Literal["json", "npy", "csv"] = "json"):
+def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json", "npy", "csv"] = "json"):
     from volseg.output import labels_bytes
 
-    rec = _job_or_404(svc, job_id)
+    rec = _job_or_404(svc, job_id, client_of(request))
     _require(rec, "labels")
     labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
     if format == "json":
@@ -686,10 +908,10 @@ def _download_stem(svc: Services, rec: JobRecord) -> str:
         **_problems(404, 409, 422, 503),
     },
 )
-def get_labels_ply(job_id: JobId, svc: Svc, encoding: Literal["binary", "ascii"] = "binary"):
+def get_labels_ply(job_id: JobId, svc: Svc, request: Request, encoding: Literal["binary", "ascii"] = "binary"):
     from volseg.output import labelled_ply_bytes
 
-    rec = _job_or_404(svc, job_id)
+    rec = _job_or_404(svc, job_id, client_of(request))
     _require(rec, "labels")
     labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
     cloud = _load(svc, "clouds", rec.cloud_id)
@@ -712,8 +934,8 @@ def _finite_or_none(values) -> list[float | None]:
     summary="Eigenvalues of the volumetric Laplace–Beltrami operator",
     responses=_problems(404, 409, 422, 503),
 )
-def get_eigenvalues(job_id: JobId, svc: Svc) -> dict:
-    rec = _job_or_404(svc, job_id)
+def get_eigenvalues(job_id: JobId, svc: Svc, request: Request) -> dict:
+    rec = _job_or_404(svc, job_id, client_of(request))
     _require(rec, "eigenvalues", "eigensolve")
     art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "tangential_fraction"])
     return {
@@ -778,10 +1000,10 @@ _GRID_HEADERS = {
         **_problems(404, 409, 422, 503),
     },
 )
-def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, format: Literal["npy", "nrrd"] = "npy"):
+def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, request: Request, format: Literal["npy", "nrrd"] = "npy"):
     from volseg.output import volume_nrrd_bytes
 
-    rec = _job_or_404(svc, job_id)
+    rec = _job_or_404(svc, job_id, client_of(request))
     _require(rec, "eigenfunctions", "eigensolve")
     art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "omega_index", "node_values"])
     _mode_or_404(art, mode)
@@ -813,8 +1035,10 @@ def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, format: Literal["npy"
         **_problems(404, 409, 422, 503),
     },
 )
-def get_eigenfunction_points(job_id: JobId, mode: Mode, svc: Svc, format: Literal["json", "npy"] = "json"):
-    rec = _job_or_404(svc, job_id)
+def get_eigenfunction_points(
+    job_id: JobId, mode: Mode, svc: Svc, request: Request, format: Literal["json", "npy"] = "json"
+):
+    rec = _job_or_404(svc, job_id, client_of(request))
     _require(rec, "eigenfunctions", "eigensolve")
     art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "point_values"])
     _mode_or_404(art, mode)

@@ -18,7 +18,7 @@ from fastapi.openapi.utils import get_openapi
 
 import volseg
 
-from . import api
+from . import api, auth
 from .jobs import JobStore, redis_client
 from .problems import PROBLEM_MEDIA_TYPE, install_handlers, problem_response
 from .schemas import JobSubmit
@@ -104,6 +104,8 @@ _JOB_LINKS = {
     "GetEigenfunction": "get_eigenfunction",
     "GetEigenfunctionAtPoints": "get_eigenfunction_points",
     "DeleteJob": "delete_job",
+    "GetPointsBin": "get_points_bin",
+    "GetPreviewPng": "get_preview_png",
 }
 
 
@@ -162,12 +164,18 @@ def create_app(settings: Settings | None = None, *, broker_label: str | None = N
     app.state.settings = s
     install_handlers(app)
     app.include_router(api.router)
+    from . import preview
+    from .web import routes as web
+
+    app.include_router(web.router)  # GET / (the page), /ui/* and points.bin
+    app.include_router(preview.router)  # preview.png
+    auth.install(app, s)  # API keys on /v1/: inside CORS (preflights need no key), outside the routes
     if s.cors_origins:
         app.add_middleware(
             CORSMiddleware,
             allow_origins=s.cors_origins,
             allow_methods=["GET", "POST", "DELETE"],
-            allow_headers=["Content-Type", "Content-Disposition"],
+            allow_headers=["Content-Type", "Content-Disposition", "Authorization", "X-API-Key"],
             expose_headers=[
                 "Location",
                 "Content-Disposition",
@@ -202,6 +210,7 @@ def create_app(settings: Settings | None = None, *, broker_label: str | None = N
                         if sch == {} or sch == {"type": "string"}:  # a Response class: no JSON body
                             content.pop("application/json")
         _add_links(schema)
+        auth.add_security_schemes(schema, s)
         app.openapi_schema = schema
         return schema
 

@@ -114,7 +114,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
             return 1
     finally:
         if worker is not None:
-            _stop(worker, "the worker", args.shutdown_grace)
+            grace = args.shutdown_grace
+            if grace is None:  # the worker's own soft shutdown, plus time to hand its message back
+                grace = settings.worker_shutdown_timeout + 10.0
+            _stop(worker, "the worker", grace)
         if embedded is not None:
             embedded.stop()
     return 0
@@ -137,6 +140,11 @@ def cmd_worker(args: argparse.Namespace) -> int:
         os.environ["VOLSEG_REDIS_URL"] = settings.redis_url
     os.environ["VOLSEG_STORE"] = str(settings.store_path)
     os.environ["VOLSEG_WORKER_CONCURRENCY"] = str(settings.worker_concurrency)
+    # SIGTERM = cold shutdown with a soft phase (see worker/celery_app.py): the running stage gets
+    # VOLSEG_WORKER_SHUTDOWN_TIMEOUT seconds, then goes back to the queue.  Read by billiard at import.
+    os.environ.setdefault("REMAP_SIGTERM", "SIGQUIT")
+    if "billiard.common" in sys.modules and os.environ["REMAP_SIGTERM"] == "SIGQUIT":  # pragma: no cover
+        log.warning("billiard was imported before the worker started: SIGTERM is a plain warm shutdown")
     from .settings import get_settings
 
     get_settings.cache_clear()
@@ -164,6 +172,61 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_gc(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from worker.celery_app import broker_url
+
+    from .gc import collect
+    from .jobs import JobStore, redis_client
+    from .store import ArtifactStore
+
+    settings = _settings(args)
+    if not settings.redis_url:
+        from .embedded import EmbeddedRedis
+
+        emb = EmbeddedRedis(settings.embedded_path)
+        if not emb.ping():
+            sys.stderr.write(
+                f"volseg gc: no Redis (VOLSEG_REDIS_URL is unset and no embedded Redis answers on {emb.socket})\n"
+            )
+            return 1
+    r = redis_client(broker_url(settings))
+    report = collect(
+        ArtifactStore(settings.store_path),
+        JobStore(r, settings.key_prefix, settings.job_ttl),
+        r,
+        settings,
+        dry_run=args.dry_run,
+        now=time.time() + args.ahead if args.ahead else None,
+    )
+    if args.json:
+        sys.stdout.write(json.dumps(report.as_dict(), indent=2) + "\n")
+    else:
+        sys.stdout.write(("dry run: " if args.dry_run else "") + report.summary() + "\n")
+    return 0
+
+
+def cmd_apikey(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .auth import new_key
+    from .settings import Settings
+
+    key, entry = new_key(args.name)
+    try:
+        Settings(api_keys=[entry])
+    except ValidationError as exc:
+        sys.stderr.write(f"volseg apikey: {exc.errors()[0]['msg']}\n")
+        return 2
+    sys.stdout.write(
+        f"key (give it to the client; it is not stored anywhere):\n  {key}\n"
+        f"entry for VOLSEG_API_KEYS (comma-separate several):\n  {entry}\n"
+    )
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "serve",
@@ -180,9 +243,9 @@ def register(subparsers) -> None:
     p.add_argument(
         "--shutdown-grace",
         type=float,
-        default=15.0,
+        default=None,
         metavar="S",
-        help="seconds the worker may take to finish its stage on shutdown",
+        help="seconds the worker may take to stop (default: VOLSEG_WORKER_SHUTDOWN_TIMEOUT + 10)",
     )
     p.set_defaults(func=cmd_serve)
 
@@ -197,3 +260,25 @@ def register(subparsers) -> None:
     w.add_argument("--store", help="artifact store directory (VOLSEG_STORE)")
     w.add_argument("--redis-url", dest="redis_url", help="Redis URL (VOLSEG_REDIS_URL; default: embedded)")
     w.set_defaults(func=cmd_worker)
+
+    g = subparsers.add_parser(
+        "gc",
+        help="delete expired artifacts, mark lost jobs failed, report what was freed",
+        description="Garbage collection of the service's store and job records (the policy is in "
+        "docs/hardening.md). Uses the deployment's VOLSEG_* settings (store, Redis, retention).",
+    )
+    g.add_argument("--dry-run", action="store_true", help="only report what would be freed")
+    g.add_argument("--json", action="store_true", help="print the report as JSON")
+    g.add_argument("--store", help="artifact store directory (VOLSEG_STORE)")
+    g.add_argument("--redis-url", dest="redis_url", help="Redis URL (VOLSEG_REDIS_URL; default: embedded)")
+    g.add_argument("--ahead", type=float, default=0.0, metavar="S", help="pretend it is S seconds later")
+    g.set_defaults(func=cmd_gc)
+
+    k = subparsers.add_parser(
+        "apikey",
+        help="make an API key and its hashed VOLSEG_API_KEYS entry",
+        description="Print a new random API key and the `name:sha256` entry to add to VOLSEG_API_KEYS "
+        "(the service stores only the hash).",
+    )
+    k.add_argument("name", help="client name (letters, digits, _ . @ -)")
+    k.set_defaults(func=cmd_apikey)

@@ -13,11 +13,21 @@ hash ``<prefix>:job:<id>`` with flat fields:
 * ``error``: JSON ``{code, detail, stage, where?}`` when failed
 * per stage ``<stage>.status`` (``pending``, ``running``, ``waiting``, ``succeeded``,
   ``failed``, ``cancelled``), ``<stage>.cached``, ``<stage>.seconds``,
-  ``<stage>.progress``, ``<stage>.message``
+  ``<stage>.progress``, ``<stage>.message``; internal: ``<stage>.attempts`` (starts),
+  ``<stage>.worker`` (node and pid of the last start)
+* ``owner`` (the API key's client name; empty without keys), ``estimate`` (JSON, the
+  up-front estimate), ``heartbeat`` (Unix seconds; a computing or waiting stage writes it
+  every few seconds — the garbage collection's evidence that a job is still alive)
+
+Beside the records: ``<prefix>:client:<h>:active`` (a sorted set of the client's queued or
+running job ids, for the per-client limit), ``<prefix>:cloud-owners:<cloud>`` (the set of
+clients that uploaded a cloud, when keys are on) and ``<prefix>:artifact-used`` (a sorted
+set: when each artifact was last asked for by a job, for the retention).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import secrets
@@ -88,6 +98,33 @@ redis.call('HSET', KEYS[1], 'updated_at', ARGV[1])
 return cur
 """
 
+# KEYS[1] the client's active set; ARGV: now, limit, job_id, job key prefix, ttl.
+# Drops ids of jobs that are no longer queued or running, then admits the job if the client
+# is below the limit.  Returns {1, active} when admitted, {0, active} when not.
+_ADMIT = """
+local members = redis.call('ZRANGE', KEYS[1], 0, -1)
+local live = 0
+for _, id in ipairs(members) do
+  if id ~= ARGV[3] then
+    local st = redis.call('HGET', ARGV[4] .. id, 'status')
+    if st == 'queued' or st == 'running' then live = live + 1 else redis.call('ZREM', KEYS[1], id) end
+  end
+end
+local limit = tonumber(ARGV[2])
+if limit > 0 and live >= limit then return {0, live} end
+redis.call('ZADD', KEYS[1], ARGV[1], ARGV[3])
+redis.call('EXPIRE', KEYS[1], tonumber(ARGV[5]))
+return {1, live + 1}
+"""
+
+# KEYS[1] job; ARGV: now.  A heartbeat only on an existing, live record.
+_HEARTBEAT = """
+local cur = redis.call('HGET', KEYS[1], 'status')
+if cur ~= 'queued' and cur ~= 'running' then return 0 end
+redis.call('HSET', KEYS[1], 'heartbeat', ARGV[1])
+return 1
+"""
+
 # KEYS[1] job; ARGV: now, field, value pairs.  Only on an existing record.
 _UPDATE = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
@@ -122,6 +159,9 @@ class JobRecord:
     error: dict | None
     filename: str | None
     stages: dict[str, StageRecord] = field(default_factory=dict)
+    owner: str = ""
+    estimate: dict | None = None
+    heartbeat: float | None = None
 
     @property
     def terminal(self) -> bool:
@@ -142,6 +182,8 @@ class JobStore:
         self._transition = client.register_script(_TRANSITION)
         self._report = client.register_script(_REPORT)
         self._update = client.register_script(_UPDATE)
+        self._admit = client.register_script(_ADMIT)
+        self._heartbeat = client.register_script(_HEARTBEAT)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "volseg", ttl: int = 14 * 24 * 3600) -> "JobStore":
@@ -153,7 +195,17 @@ class JobStore:
         return f"{self.prefix}:job:{job_id}"
 
     # ------------------------------------------------------------------ create / read
-    def create(self, job_id: str, cloud_id: str, spec_json: str, keys: dict, filename: str | None = None) -> None:
+    def create(
+        self,
+        job_id: str,
+        cloud_id: str,
+        spec_json: str,
+        keys: dict,
+        filename: str | None = None,
+        *,
+        owner: str = "",
+        estimate: dict | None = None,
+    ) -> None:
         now = time.time()
         fields = {
             "id": job_id,
@@ -166,6 +218,8 @@ class JobStore:
             "created_at": repr(now),
             "updated_at": repr(now),
             "filename": filename or "",
+            "owner": owner or "",
+            "estimate": json.dumps(estimate) if estimate else "",
         }
         for s in STAGES:
             fields[f"{s}.status"] = "pending"
@@ -207,6 +261,9 @@ class JobStore:
             error=json.loads(h["error"]) if h.get("error") else None,
             filename=h.get("filename") or None,
             stages=stages,
+            owner=h.get("owner") or "",
+            estimate=json.loads(h["estimate"]) if h.get("estimate") else None,
+            heartbeat=_f(h.get("heartbeat")),
         )
 
     def status(self, job_id: str) -> str | None:
@@ -273,6 +330,61 @@ class JobStore:
 
     def delete(self, job_id: str) -> bool:
         return bool(self.r.delete(self.key(job_id)))
+
+    def heartbeat(self, job_id: str) -> bool:
+        """Note that a stage of this (live) job is still being worked on."""
+        return bool(self._heartbeat(keys=[self.key(job_id)], args=[repr(time.time())]))
+
+    # ------------------------------------------------------------------ clients
+    def _client_key(self, client: str) -> str:
+        digest = hashlib.sha256(client.encode("utf-8")).hexdigest()[:32]
+        return f"{self.prefix}:client:{digest}:active"
+
+    def admit(self, client: str, job_id: str, limit: int) -> tuple[bool, int]:
+        """Count ``job_id`` among the client's live jobs unless it already has ``limit`` (0 = no limit).
+
+        Call it after :meth:`create` (the record must exist, or the next call drops the id).
+        Returns (admitted, live jobs of the client including this one if admitted).
+        """
+        ok, live = self._admit(
+            keys=[self._client_key(client)],
+            args=[repr(time.time()), str(int(limit)), job_id, f"{self.prefix}:job:", str(self.ttl)],
+        )
+        return bool(ok), int(live)
+
+    def release(self, client: str, job_id: str) -> None:
+        self.r.zrem(self._client_key(client), job_id)
+
+    def add_cloud_owner(self, cloud_id: str, owner: str) -> None:
+        self.r.sadd(f"{self.prefix}:cloud-owners:{cloud_id}", owner)
+
+    def owns_cloud(self, cloud_id: str, owner: str) -> bool:
+        return bool(self.r.sismember(f"{self.prefix}:cloud-owners:{cloud_id}", owner))
+
+    def forget_cloud(self, cloud_id: str) -> None:
+        self.r.delete(f"{self.prefix}:cloud-owners:{cloud_id}")
+
+    # ------------------------------------------------------------------ artifacts' last use
+    def touch_artifacts(self, refs: list[tuple[str, str]]) -> None:
+        """Record that a job asked for these (kind, key) artifacts now (retention counts from here)."""
+        if refs:
+            now = time.time()
+            self.r.zadd(f"{self.prefix}:artifact-used", {f"{k}:{v}": now for k, v in refs})
+
+    def artifact_last_used(self, kind: str, key: str) -> float | None:
+        v = self.r.zscore(f"{self.prefix}:artifact-used", f"{kind}:{key}")
+        return None if v is None else float(v)
+
+    def forget_artifact(self, kind: str, key: str) -> None:
+        self.r.zrem(f"{self.prefix}:artifact-used", f"{kind}:{key}")
+
+    def iter_ids(self):
+        """Every job id with a record (SCAN; for the garbage collection)."""
+        pre = f"{self.prefix}:job:"
+        for k in self.r.scan_iter(match=pre + "*", count=1000):
+            jid = k[len(pre) :] if isinstance(k, str) else k.decode()[len(pre) :]
+            if is_job_id(jid):
+                yield jid
 
 
 def _enc(v) -> str:

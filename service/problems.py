@@ -241,7 +241,8 @@ def install_handlers(app: FastAPI) -> None:
         if status == 405:
             detail = f"method {request.method} is not allowed on {request.url.path}"
             headers["Allow"] = _allowed_methods(request) or headers.get("Allow", "")
-        return problem_response(request, status, detail, headers=headers or None)
+        code = "too_large" if status == 413 else None  # the same code as the Content-Length refusal
+        return problem_response(request, status, detail, code=code, headers=headers or None)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

@@ -105,6 +105,20 @@ class JobError(BaseModel):
     where: str | None = None
 
 
+class JobEstimate(BaseModel):
+    """What a job was estimated to cost before it was queued (see docs/hardening.md)."""
+
+    model_config = ConfigDict(extra="allow")
+    points: int = Field(ge=0)
+    distinct_points: int = Field(ge=0)
+    grid_shape: list[int] = Field(min_length=3, max_length=3)
+    grid_spacing: float
+    grid_nodes: int = Field(ge=0, description="Nodes of the whole grid box.")
+    nodes_in_omega: int = Field(ge=0, description="Estimated grid nodes in Ω (the eigenproblem's size).")
+    memory_mb: float = Field(ge=0, description="Estimated peak memory of a worker process (MB).")
+    eigensolve_seconds: float = Field(ge=0, description="Estimated eigensolve time (s).")
+
+
 class Job(BaseModel):
     """A segmentation job and where it is."""
 
@@ -148,6 +162,9 @@ class Job(BaseModel):
     finished_at: datetime | None = None
     stages: Stages
     error: JobError | None = Field(None, description="Why the job failed.")
+    estimate: JobEstimate | None = Field(
+        None, description="The estimate `POST /v1/jobs` checked against the limits before queuing the job."
+    )
     links: dict[str, str] = Field(description="`self`, `cloud`, and the result URLs once they exist.")
 
 

@@ -60,6 +60,13 @@ class Settings(BaseSettings):
         "CORS closed (no Access-Control-* headers).",
     )
     public_docs: bool = Field(True, description="Serve the OpenAPI schema at /openapi.json and the docs at /docs.")
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="API keys, stored hashed: comma-separated `name:sha256hex` entries (`volseg apikey NAME` "
+        "makes a key and its entry). Empty = no keys, an open API. With keys, every `/v1` request needs "
+        "`Authorization: Bearer <key>` (or `X-API-Key: <key>`) and a client sees only its own clouds and "
+        "jobs (404 for the others'); identical clouds still share the cache.",
+    )
 
     # ------------------------------------------------------------------ limits
     max_upload_bytes: int = Field(
@@ -72,6 +79,40 @@ class Settings(BaseSettings):
         64 * 1024, ge=256, description="Largest JSON body (job submission) or `spec` form field accepted."
     )
     max_points: int = Field(5_000_000, ge=4, description="Most points a cloud may have (413 above).")
+    max_active_jobs_per_client: int = Field(
+        20,
+        ge=0,
+        description="Queued or running jobs one client (its API key, else its IP address) may have; one "
+        "more is refused with 429 and `Retry-After`. 0 = no limit.",
+    )
+    max_omega_nodes: int = Field(
+        1_000_000,
+        ge=1000,
+        description="Most grid nodes in Ω a job may have. `POST /v1/jobs` estimates them (and the memory and "
+        "time) before queuing and refuses a spec over a limit with 422 and the estimate; the eigensolve "
+        "stage checks the exact count again before it allocates anything.",
+    )
+    worker_memory_mb: int = Field(
+        8192,
+        ge=256,
+        description="Memory budget of one worker process (MB): a job whose estimated peak exceeds it is "
+        "refused up front (422) rather than left to the kernel's OOM killer.",
+    )
+    estimate_base_mb: float = Field(
+        250.0, ge=0, description="Memory model: peak MB of an eigensolve = this + `estimate_mb_per_node` × nodes in Ω."
+    )
+    estimate_mb_per_node: float = Field(
+        0.04,
+        gt=0,
+        description="Memory model: MB per node in Ω (matrices, factor, eigenvectors; measured with "
+        "`benchmarks/bench_load.py --calibrate`, see docs/hardening.md).",
+    )
+    estimate_seconds_per_node: float = Field(
+        0.002,
+        gt=0,
+        description="Time model: eigensolve seconds per node in Ω (assembly + factor + iterations). A spec whose "
+        "estimate exceeds `eigensolve_soft_time_limit` is refused up front (422).",
+    )
 
     # ------------------------------------------------------------------ worker and queue
     worker_concurrency: int = Field(
@@ -122,13 +163,56 @@ class Settings(BaseSettings):
         ge=60,
         description="Seconds a job record is kept in Redis after it was created or last changed status.",
     )
+    worker_shutdown_timeout: float = Field(
+        30.0,
+        ge=0,
+        le=3600,
+        description="On SIGTERM a worker stops taking stages and gives the running one this many seconds to "
+        "finish; then it stops it and puts its message back on the queue for another worker (stages are "
+        "idempotent). Keep it below the orchestrator's grace period (Compose: `stop_grace_period`).",
+    )
+    worker_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="Niceness of the worker's pool processes, so that an API on the same machine stays "
+        "responsive while stages compute.",
+    )
+    redis_outage_wait: float = Field(
+        120.0,
+        ge=0,
+        description="How long a running stage keeps retrying its job-record writes while Redis is unreachable "
+        "(progress reports are skipped meanwhile) before it gives up on the stage.",
+    )
+    artifact_retention: int = Field(
+        7 * 24 * 3600,
+        ge=0,
+        description="Seconds an artifact (cloud or stage output) that no job record references is kept after it "
+        "was made or last used; then `volseg gc` deletes it. An artifact a live or retained job references "
+        "is never deleted.",
+    )
+    tmp_retention: int = Field(
+        3600, ge=60, description="Seconds before `volseg gc` removes a stray temporary directory of the store."
+    )
+    gc_interval: int = Field(
+        3600,
+        ge=0,
+        description="Seconds between the garbage collections a worker runs by itself (one worker at a time, "
+        "under a Redis lock); 0 = only `volseg gc`.",
+    )
+    stale_job_after: int = Field(
+        1800,
+        ge=10,
+        description="A queued or running job with no message in any queue, no heartbeat and no change for this "
+        "long is marked failed (`lost`) by the garbage collection: no accepted job stays pending forever.",
+    )
     readiness_timeout: float = Field(
         1.0, gt=0, le=30, description="Seconds /readyz waits for a worker to answer a ping."
     )
     log_level: str = Field("info", description="Log level of the API and the workers.")
 
     # ------------------------------------------------------------------ validation
-    @field_validator("cors_origins", "queues", mode="before")
+    @field_validator("cors_origins", "queues", "api_keys", mode="before")
     @classmethod
     def _split_csv(cls, v):
         if isinstance(v, str):
@@ -146,6 +230,27 @@ class Settings(BaseSettings):
         unknown = [q for q in v if q not in STAGES]
         if unknown or not v:
             raise ValueError(f"queues must be a non-empty subset of {', '.join(STAGES)}; got {v}")
+        return v
+
+    @field_validator("api_keys")
+    @classmethod
+    def _hashed_keys(cls, v: list[str]) -> list[str]:
+        import re
+
+        names = set()
+        for entry in v:
+            name, _, digest = entry.rpartition(":")
+            if not re.fullmatch(r"[0-9a-f]{64}", digest):
+                raise ValueError(
+                    "api_keys holds SHA-256 hashes of the keys, not the keys: entries are `name:<64 hex digits>` "
+                    "(make one with `volseg apikey NAME`)"
+                )
+            if name and not re.fullmatch(r"[A-Za-z0-9_.@-]{1,64}", name):
+                raise ValueError(f"api_keys: bad client name {name!r} (letters, digits, _ . @ -)")
+            name = name or digest[:12]
+            if name in names:
+                raise ValueError(f"api_keys: client name {name!r} appears twice")
+            names.add(name)
         return v
 
     @field_validator("redis_url", mode="before")
@@ -172,6 +277,14 @@ class Settings(BaseSettings):
 
     def time_limit(self, stage: str) -> float:
         return float(getattr(self, f"{stage}_time_limit"))
+
+    def api_key_table(self) -> dict[str, str]:
+        """SHA-256 hex digest of each key → the client name it stands for."""
+        out = {}
+        for entry in self.api_keys:
+            name, _, digest = entry.rpartition(":")
+            out[digest] = name or digest[:12]
+        return out
 
     @property
     def store_path(self) -> Path:

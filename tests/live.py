@@ -54,6 +54,7 @@ def base_env(tmp: Path, redis_url: str | None, **extra: str) -> dict:
         VOLSEG_EMBEDDED_DIR=str(tmp / "redis"),
         VOLSEG_KEY_PREFIX=f"volseg-test-{secrets.token_hex(4)}",
         VOLSEG_LOG_LEVEL="warning",
+        VOLSEG_WORKER_SHUTDOWN_TIMEOUT="3",  # a stage still running at the end of a test is handed back quickly
         PYTHONPATH=os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p),
         PYTHONUNBUFFERED="1",
     )

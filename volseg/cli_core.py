@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from .errors import VolsegError
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams
@@ -61,21 +62,46 @@ def _add_eigen_options(p: argparse.ArgumentParser) -> None:
                             "lobpcg-amg", "scipy"],
                    help="eigensolver (see docs/method.md for which wins at which size)")
     g.add_argument("--tol", type=float, default=e.tol, help="relative residual tolerance")
+    g.add_argument("--method", choices=["volumetric", "surface"], default=e.method,
+                   help="'volumetric' = level-set Laplace–Beltrami eigenfunctions on Ω (the paper); 'surface' = the "
+                        "baseline: eigenfunctions of the point-cloud Laplacian (robust-laplacian) of the points")
+    g.add_argument("--surface-neighbors", type=int, default=e.surface_neighbors,
+                   help="neighbours per point of the surface baseline's Laplacian")
 
 
 def _add_segment_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("segmentation (paper §4)")
     s = SegmentationParams()
-    g.add_argument("--regions", type=int, choices=[2, 4], default=s.regions, help="number of regions")
-    g.add_argument("--modes", default=None,
-                   help="comma-separated modes, 1-based over non-constant eigenfunctions (default 1 for two "
-                        "regions, 1,2 for four)")
+    g.add_argument("--regions", type=_regions_arg, default=s.regions,
+                   help="number of regions: an integer ≥ 2 (2 and 4 run the paper's Algorithms 1 and 2, others "
+                        "recursive two-region splits) or 'auto'")
+    g.add_argument("--modes", default="auto",
+                   help="comma-separated modes, 1-based over non-constant eigenfunctions, or 'auto' (1 for two "
+                        "regions, 1,2 for four, the first max(K-1, 2) for recursive splits)")
+    g.add_argument("--algorithm", choices=["paper", "recursive"], default=s.algorithm,
+                   help="'paper': Algorithms 1/2 for 2 and 4 regions; 'recursive': recursive splits for every K")
+    g.add_argument("--max-regions", type=int, default=s.max_regions, help="with --regions auto: at most this many")
+    g.add_argument("--split-threshold", type=float, default=s.split_threshold,
+                   help="with --regions auto: split while the energy drops by at least this fraction")
+    g.add_argument("--cleanup-fraction", type=float, default=s.cleanup_fraction,
+                   help="coherent parts: merge connected pieces smaller than this fraction of the points")
+    g.add_argument("--no-cleanup", action="store_true", help="keep stray pieces (no coherent-parts clean-up)")
     g.add_argument("--mu", type=float, default=s.mu, help="split-Bregman penalty μ")
     g.add_argument("--seg-tol", type=float, default=s.tol, help="ε0: stop when ‖ψⁿ⁺¹−ψⁿ‖/√n ≤ this")
     g.add_argument("--max-iter", type=int, default=s.max_iter, help="N0: at most this many iterations")
     g.add_argument("--stable-iter", type=int, default=s.stable_iter,
                    help="stop when the labels have not changed for this many iterations")
     g.add_argument("--init", choices=["sign", "kmeans"], default=s.init, help="initial partition")
+
+
+def _regions_arg(text: str):
+    """``--regions``: 'auto' or an integer."""
+    if text == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or 'auto', got {text!r}") from None
 
 
 def _density_params(a) -> tuple[DensityParams, GridParams]:
@@ -87,12 +113,14 @@ def _density_params(a) -> tuple[DensityParams, GridParams]:
 
 def _eigen_params(a) -> EigenParams:
     return EigenParams(k=a.k, operator=a.operator, normal_weight=a.normal_weight, quadrature=a.quadrature,
-                       solver=a.solver, tol=a.tol)
+                       solver=a.solver, tol=a.tol, method=a.method, surface_neighbors=a.surface_neighbors)
 
 
 def _segment_params(a) -> SegmentationParams:
-    modes = [int(m) for m in a.modes.split(",")] if a.modes else None
-    return SegmentationParams(regions=a.regions, modes=modes, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
+    modes = "auto" if not a.modes or a.modes == "auto" else [int(m) for m in a.modes.split(",")]
+    return SegmentationParams(regions=a.regions, modes=modes, algorithm=a.algorithm, max_regions=a.max_regions,
+                              split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
+                              cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
 
 
@@ -219,8 +247,9 @@ def cmd_segment(a) -> int:
                                   f"{cloud.points.shape[0]}", code="mismatch")
         else:
             cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
-        if max(seg_params.effective_modes) >= eig.k:
-            raise VolsegError(f"modes {seg_params.effective_modes} need k > {max(seg_params.effective_modes)} "
+        explicit = seg_params.effective_modes
+        if explicit and max(explicit) >= eig.k:
+            raise VolsegError(f"modes {explicit} need k > {max(explicit)} "
                               f"eigenpairs; there are {eig.k}", code="invalid_spec")
         seg = compute_segmentation(dens, eig, seg_params, progress=reporter.stage("segmentation"))
         write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
@@ -232,10 +261,19 @@ def cmd_segment(a) -> int:
     except VolsegError as exc:
         print(f"volseg segment: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
         return 2
+    except ValidationError as exc:
+        print(f"volseg segment: error: invalid parameters: {exc}", file=sys.stderr)
+        return 2
     sizes = ", ".join(f"{r['points']}" for r in seg.regions)
     es = eig.stats
+    cl = seg.stats.get("cleanup", {})
+    if cl.get("enabled"):
+        coherent = (f"{seg.stats.get('parts')} coherent parts (clean-up merged {cl.get('merged_pieces', 0)} pieces, "
+                    f"{cl.get('merged_points', 0)} points, below {cl.get('min_points', 0)} points)")
+    else:
+        coherent = f"{seg.stats.get('parts')} connected parts (no clean-up)"
     print(
-        f"{len(seg.regions)} regions ({sizes} points) from modes {seg.modes}; {seg.iterations} iterations "
+        f"{len(seg.regions)} regions ({sizes} points) in {coherent} from modes {seg.modes}; {seg.iterations} iterations "
         f"({seg.stop_reason}); seconds: read {t_read:.2f}, density {dens.stats.get('seconds_radii', 0) + dens.stats.get('seconds_density', 0):.2f}, "
         f"eigensolve {es.get('seconds_assembly', 0) + es.get('seconds_eigensolve', 0):.2f}"
         f"{' (reused)' if a.eigen_dir else ''}, segmentation {seg.stats.get('seconds', 0):.2f}"

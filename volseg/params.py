@@ -18,7 +18,8 @@ import hashlib
 import json
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 #: b0 of Liu, Chen & Lu (2015), the blobbyness that suits atoms of proteins.
 B0_DEFAULT = 0.3875
@@ -140,6 +141,17 @@ class EigenParams(_Model):
         "with SuperLU (always available, slow); 'auto' picks by size.",
     )
     tol: float = Field(1e-8, gt=0, lt=1e-2, description="Relative residual tolerance of the eigenpairs.")
+    method: Literal["volumetric", "surface"] = Field(
+        "volumetric",
+        description="Which eigenfunctions segment the cloud: 'volumetric' = the level-set Laplace–Beltrami "
+        "operator on Ω = {φ ≥ 1} (the paper's method); 'surface' = the baseline the paper compares with: "
+        "eigenfunctions of the point-cloud Laplacian of robust-laplacian (Sharp & Crane 2020) on the points "
+        "themselves, extended to the nodes of Ω so that the same segmentation runs on them "
+        "(volseg.surface).  'surface' ignores operator, normal_weight, quadrature and solver.",
+    )
+    surface_neighbors: int = Field(
+        30, ge=6, le=100, description="Neighbours per point of the surface baseline's point-cloud Laplacian."
+    )
 
     @property
     def effective_normal_weight(self) -> float:
@@ -150,21 +162,83 @@ class EigenParams(_Model):
 
 Modes = list[Annotated[int, Field(ge=1, le=63)]]
 
+#: Most regions a segmentation may ask for (``regions``, ``max_regions``).
+MAX_REGIONS = 64
+
 
 class SegmentationParams(_Model):
-    """VPCMS model solved by split Bregman (paper §4, Algorithms 1 and 2)."""
+    """VPCMS model solved by split Bregman (paper §4, Algorithms 1 and 2), for any number of regions."""
 
-    regions: Literal[2, 4] = Field(2, description="Number of regions: 2 (Algorithm 1) or 4 (Algorithm 2).")
-    modes: Modes | None = Field(
-        None,
-        min_length=1,
-        max_length=16,
+    regions: Annotated[int, Field(ge=2, le=MAX_REGIONS)] | Literal["auto"] = Field(
+        2,
+        description="Number of regions: an integer from 2 to 64, or 'auto' (chosen by the energy rule of "
+        "split_threshold, at most max_regions).  2 runs Algorithm 1 and 4 Algorithm 2 of the paper (unless "
+        "algorithm = 'recursive'); any other number, and 'auto', recursive two-region splits: the region "
+        "whose best split lowers the Mumford–Shah energy most is split next, every region is one connected "
+        "part of Ω (a split that leaves a region in several pieces makes each piece a region), and the "
+        "count is brought to K by merging the adjacent pair whose merge costs least (see docs/method.md).",
+    )
+    modes: Literal["auto"] | Annotated[Modes, Field(min_length=1, max_length=16)] | None = Field(
+        "auto",
         description="Eigenfunctions that make F, 1-based, counting only non-constant ones (mode 1 is "
-        "the first non-constant eigenfunction).  Default: [1] for 2 regions, [1, 2] for 4.",
+        "the first non-constant eigenfunction), or 'auto' (null means the same): the paper's [1] for "
+        "Algorithm 1 and [1, 2] for Algorithm 2; for recursive splits the first max(K − 1, 2) modes (with "
+        "'auto' regions, the first max_regions − 1), at most all that the eigen stage computed, each "
+        "weighted by √(λ1/λj) (see mode_weighting).",
     )
     weights: list[Annotated[float, Field(gt=0, le=1000)]] | None = Field(
-        None, description="λ_l per region (default all 1)."
+        None, description="λ_l per region (default all 1); only for Algorithms 1 and 2 (2 or 4 regions)."
     )
+    algorithm: Literal["paper", "recursive"] = Field(
+        "paper",
+        description="'paper': 2 regions by Algorithm 1, 4 by Algorithm 2, every other K (and 'auto') by "
+        "recursive two-region splits; 'recursive': recursive splits for every K.",
+    )
+    max_regions: int = Field(
+        12, ge=2, le=MAX_REGIONS, description="With regions = 'auto': at most this many regions."
+    )
+    split_threshold: float = Field(
+        0.05,
+        gt=0,
+        lt=1,
+        description="With regions = 'auto': keep splitting while the best split lowers the Mumford–Shah "
+        "energy (data term + cut area) by at least this fraction of the data term of Ω as one region.",
+    )
+    min_region_fraction: float = Field(
+        0.005,
+        ge=0,
+        lt=0.5,
+        description="Recursive splits: a piece of a split smaller than this fraction of the nodes of Ω "
+        "goes back to the other side of the cut (no tiny regions); regions below twice this are not split.",
+    )
+    data_weight: float = Field(
+        1.0,
+        gt=0,
+        le=1000,
+        description="Recursive splits: λ of every region (eq. 15), the weight of the data term against the "
+        "cut area (grid units: a node weighs λ‖F − c‖², a grid face 1).  Smaller values make cuts cost more, "
+        "so they settle where the shape is narrow.",
+    )
+    mode_weighting: Literal["eigenvalue", "none"] = Field(
+        "eigenvalue",
+        description="Recursive splits: scale of each mode in F after normalising it to unit RMS over Ω — "
+        "'eigenvalue' = mode j times √(λ1/λj) (F is then the commute-time embedding and the coarse modes "
+        "dominate), 'none' = all equal.  Algorithms 1 and 2 always weigh the modes equally (the paper).",
+    )
+    cleanup: bool = Field(
+        True,
+        description="Coherent parts: on the k-nearest-neighbour graph of the points, every connected "
+        "piece of a label with fewer than cleanup_fraction × (number of points) points is merged into its "
+        "largest neighbouring piece (repeated until none is left).  The stats of the result say how many "
+        "pieces and points moved.",
+    )
+    cleanup_fraction: float = Field(
+        0.01,
+        ge=0,
+        lt=0.5,
+        description="Size below which a connected piece of a label is merged (fraction of the points).",
+    )
+    cleanup_knn: int = Field(8, ge=2, le=64, description="k of the k-nearest-neighbour graph of the clean-up.")
     mu: float = Field(
         10.0,
         gt=0,
@@ -194,7 +268,8 @@ class SegmentationParams(_Model):
         "sign",
         description="Initial partition: 'sign' = signs of the chosen modes (2 regions: mode sign; 4 regions: "
         "signs of the first two modes, or of one mode and of its deviation from the mean on each half); "
-        "'kmeans' = 2-/4-means of the normalised F (deterministic seed).",
+        "'kmeans' = 2-/4-means of the normalised F (deterministic seed).  A recursive split starts from "
+        "the best two-means cut of F along its principal axis in the region.",
     )
     boundary: Literal["neumann", "none"] = Field(
         "neumann",
@@ -204,24 +279,58 @@ class SegmentationParams(_Model):
         "ignored) — for comparison only.",
     )
 
-    @field_validator("modes")
+    @field_validator("regions", mode="wrap")
     @classmethod
-    def _distinct(cls, v: list[int] | None) -> list[int] | None:
-        if v is not None and len(set(v)) != len(v):
-            raise ValueError("modes must be distinct")
-        return v
+    def _regions(cls, v, handler):
+        # one error at the field itself (not one per member of the union), and no bool
+        if isinstance(v, bool) or (isinstance(v, str) and v != "auto"):
+            raise PydanticCustomError("regions", "regions must be an integer from 2 to {hi} or 'auto'", {"hi": MAX_REGIONS})
+        try:
+            return handler(v)
+        except ValidationError:
+            raise PydanticCustomError(
+                "regions", "regions must be an integer from 2 to {hi} or 'auto'", {"hi": MAX_REGIONS}
+            ) from None
+
+    @field_validator("modes", mode="wrap")
+    @classmethod
+    def _modes(cls, v, handler):
+        if v is None or v == "auto":
+            return "auto"
+        if isinstance(v, bool) or not isinstance(v, (list, tuple)):
+            raise PydanticCustomError("modes", "modes must be 'auto' or a list of 1 to 16 mode numbers from 1 to 63")
+        try:
+            out = handler(v)
+        except ValidationError:
+            raise PydanticCustomError(
+                "modes", "modes must be 'auto' or a list of 1 to 16 mode numbers from 1 to 63"
+            ) from None
+        if len(set(out)) != len(out):
+            raise PydanticCustomError("modes", "modes must be distinct")
+        return out
 
     @model_validator(mode="after")
     def _consistent(self) -> "SegmentationParams":
-        if self.weights is not None and len(self.weights) != self.regions:
-            raise ValueError(f"weights needs one value per region ({self.regions})")
+        if self.weights is not None:
+            if not self.uses_paper_algorithm:
+                raise ValueError("weights apply to Algorithms 1 and 2 only (regions 2 or 4, algorithm 'paper')")
+            if len(self.weights) != self.regions:
+                raise ValueError(f"weights needs one value per region ({self.regions})")
         return self
 
     @property
-    def effective_modes(self) -> list[int]:
-        if self.modes is not None:
+    def uses_paper_algorithm(self) -> bool:
+        """True when the paper's Algorithm 1 (2 regions) or 2 (4 regions) runs."""
+        return self.algorithm == "paper" and self.regions in (2, 4)
+
+    @property
+    def effective_modes(self) -> list[int] | None:
+        """The modes given, or the paper's defaults for Algorithms 1/2; None when they depend on the eigen stage."""
+        if self.modes != "auto":
             return list(self.modes)
-        return [1] if self.regions == 2 else [1, 2]
+        if self.uses_paper_algorithm:
+            return [1] if self.regions == 2 else [1, 2]
+        return None
 
 
 class Spec(_Model):
@@ -234,7 +343,8 @@ class Spec(_Model):
 
     @model_validator(mode="after")
     def _modes_within_k(self) -> "Spec":
-        top = max(self.segmentation.effective_modes)
+        modes = self.segmentation.effective_modes
+        top = max(modes) if modes else 1
         if top > self.eigen.k - 1:
             raise ValueError(
                 f"segmentation.modes asks for mode {top} but eigen.k = {self.eigen.k} gives modes 1..{self.eigen.k - 1}"

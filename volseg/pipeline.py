@@ -245,7 +245,16 @@ def compute_eigen(
     params: EigenParams = EigenParams(),
     progress: Progress = _no_progress,
 ) -> EigenResult:
-    """Stage 2: basis, stiffness and mass matrices, eigenpairs (paper §3.2)."""
+    """Stage 2: basis, stiffness and mass matrices, eigenpairs (paper §3.2).
+
+    With ``params.method == 'surface'`` the eigenpairs are those of the surface
+    baseline instead (a point-cloud Laplacian of the points, extended to the nodes
+    of Ω; :func:`volseg.surface.compute_surface_eigen`).
+    """
+    if params.method == "surface":
+        from .surface import compute_surface_eigen
+
+        return compute_surface_eigen(dens, params, progress)
     from .eigen import solve_eigenpairs
     from .fem import assemble
 

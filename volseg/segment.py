@@ -54,7 +54,16 @@ from .params import SegmentationParams
 
 log = logging.getLogger(__name__)
 
-__all__ = ["split_bregman_two_phase", "split_bregman_four_phase", "initial_labels", "segment_eigenfunctions"]
+__all__ = [
+    "split_bregman_two_phase",
+    "split_bregman_four_phase",
+    "initial_labels",
+    "auto_modes",
+    "knn_graph",
+    "coherent_parts",
+    "segment_eigenfunctions",
+    "segment_eigenfunctions_many",
+]
 
 Progress = Callable[[float, str], None]
 
@@ -842,6 +851,387 @@ def split_bregman_four_phase(
     return labels, psi
 
 
+# --------------------------------------------------------------------------- any number of regions
+
+
+def _two_means_threshold(values: np.ndarray) -> float:
+    """Threshold of the exact best two-means split of 1-D ``values`` (sorted prefix sums)."""
+    s = np.sort(values)
+    n = s.size
+    if n < 2 or s[0] == s[-1]:
+        return float(s[0]) if n else 0.0
+    c, c2 = np.cumsum(s), np.cumsum(s * s)
+    left_n = np.arange(1, n, dtype=np.float64)
+    right_n = n - left_n
+    left = c2[:-1] - c[:-1] ** 2 / left_n
+    right = (c2[-1] - c2[:-1]) - (c[-1] - c[:-1]) ** 2 / right_n
+    cost = left + right
+    cost[s[1:] == s[:-1]] = np.inf  # a threshold must fall between distinct values
+    j = int(np.argmin(cost))
+    return 0.5 * float(s[j] + s[j + 1])
+
+
+def _principal_split(feats: np.ndarray) -> np.ndarray:
+    """Initial two-region partition of a region: best two-means cut of F along its principal axis.
+
+    Returns codes 0 (the side with the larger projection) and 1.  The sign of the
+    principal axis is fixed by its largest component, so the codes do not depend on
+    the node order.
+    """
+    centred = feats - feats.mean(axis=0)
+    cov = centred.T @ centred
+    w, v = np.linalg.eigh(cov)
+    axis = v[:, -1]
+    axis = axis * np.sign(axis[np.argmax(np.abs(axis))])
+    proj = centred @ axis
+    return (proj < _two_means_threshold(proj)).astype(np.int64)
+
+
+def _sse(feats: np.ndarray) -> float:
+    """Σ ‖F − mean‖² over the rows."""
+    if feats.shape[0] == 0:
+        return 0.0
+    centred = feats - feats.mean(axis=0)
+    return float(np.einsum("ij,ij->", centred, centred))
+
+
+def _cut_faces(volume: np.ndarray) -> int:
+    """Grid faces between two nodes of the region (value ≥ 0) with different values."""
+    cut = 0
+    for a in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[a] = slice(0, -1)
+        hi[a] = slice(1, None)
+        x, y = volume[tuple(lo)], volume[tuple(hi)]
+        cut += int(np.count_nonzero((x >= 0) & (y >= 0) & (x != y)))
+    return cut
+
+
+@dataclass
+class _Candidate:
+    """The best two-region split of one region: its energy gain and the resulting parts."""
+
+    gain: float
+    parts: list  # node positions (into the Ω node list) of each connected part
+    iterations: int
+
+
+class _RecursiveSplitter:
+    """Recursive two-region VPCMS splits of Ω into connected regions (any K, automatic K).
+
+    Energy: the piecewise-constant Mumford–Shah energy of the paper (eq. 15 with unit
+    λ) for a partition into regions R: ``Σ_R Σ_{p∈R} ‖F_p − c_R‖² + #(grid faces between
+    regions)``, in grid units as in :func:`split_bregman_two_phase`.  The split of a
+    region is Algorithm 1 on that region alone (its nodes as Ω, φ set to 0 outside it so
+    that the Neumann extension points into the region, i.e. ∂ψ/∂n = 0 on its whole
+    boundary, the cut included), started from the best two-means cut along the
+    principal axis of F in the region.  Pieces of the result smaller than ``min_nodes``
+    return to the other side; every remaining connected piece (6-neighbourhood) becomes
+    a region.  The gain of the split is the drop of the energy.  At every step the
+    region with the largest gain is split (greedy divisive clustering), and each step's
+    partition is kept, so one run serves every K.
+    """
+
+    def __init__(self, feats: np.ndarray, mask: np.ndarray, phi: np.ndarray, params: SegmentationParams):
+        from scipy import ndimage
+
+        self.feats = feats
+        self.mask = mask
+        self.phi = phi
+        self.params = params
+        self.n = feats.shape[0]
+        self.ijk = np.stack(np.nonzero(mask), axis=1).astype(np.int64)  # C order = feature order
+        self.min_nodes = max(int(np.ceil(params.min_region_fraction * self.n)), 1)
+        self.total_sse = _sse(feats)
+        self.data_weight = float(params.data_weight)
+        self.iterations = 0
+        self._ndimage = ndimage
+        self._structure = ndimage.generate_binary_structure(3, 1)
+        # initial regions: the connected pieces of Ω; tiny ones go with the largest
+        comp, count = ndimage.label(mask, structure=self._structure)
+        comp = comp[mask] - 1
+        sizes = np.bincount(comp, minlength=count)
+        big = np.flatnonzero(sizes >= self.min_nodes)
+        if big.size == 0:
+            big = np.array([int(np.argmax(sizes))])
+        largest = big[np.argmax(sizes[big])]
+        comp = np.where(np.isin(comp, big), comp, largest)
+        self.regions: dict[int, np.ndarray] = {}
+        for c in big:
+            self.regions[len(self.regions)] = np.flatnonzero(comp == c)
+        self.labels = np.empty(self.n, dtype=np.int64)
+        for r, nodes in self.regions.items():
+            self.labels[nodes] = r
+        self._next_id = len(self.regions)
+        self._candidates: dict[int, _Candidate | None] = {}
+
+    # ---------------------------------------------------------------- one split
+    def _candidate(self, r: int) -> _Candidate | None:
+        if r in self._candidates:
+            return self._candidates[r]
+        nodes = self.regions[r]
+        cand = None
+        if nodes.size >= 2 * self.min_nodes:
+            cand = self._split(nodes)
+        self._candidates[r] = cand
+        return cand
+
+    def _split(self, nodes: np.ndarray) -> _Candidate | None:
+        p = self.params
+        ijk = self.ijk[nodes]
+        lo = np.maximum(ijk.min(axis=0) - 2, 0)
+        hi = np.minimum(ijk.max(axis=0) + 3, np.asarray(self.mask.shape))
+        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+        local = ijk - lo
+        sub = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
+        sub[local[:, 0], local[:, 1], local[:, 2]] = True
+        phi_sub = np.where(sub, self.phi[box], 0.0)
+        feats = self.feats[nodes]
+        init = _principal_split(feats)
+        if init.min() == init.max():
+            return None
+        op = _build_operator(sub, phi_sub, p.boundary)
+        perm = op.perm
+        level_sets = [_LevelSet(op, (init == 0)[perm], p.mu)]
+        fidelity = _Fidelity(feats[perm], np.full(2, self.data_weight))
+        lab_int, hist = _run(level_sets, fidelity, p.tol, p.max_iter, p.stable_iter, None)
+        self.iterations += int(hist["iterations"])
+        side = np.empty_like(lab_int)
+        side[perm] = lab_int
+        parts = self._pieces(sub, local, side)
+        if len(parts) < 2:
+            return None
+        vol = np.full(sub.shape, -1, dtype=np.int64)
+        part_of = np.empty(nodes.size, dtype=np.int64)
+        for j, q in enumerate(parts):
+            part_of[q] = j
+        vol[local[:, 0], local[:, 1], local[:, 2]] = part_of
+        gain = self.data_weight * (_sse(feats) - sum(_sse(feats[q]) for q in parts)) - _cut_faces(vol)
+        return _Candidate(float(gain), [nodes[q] for q in parts], int(hist["iterations"]))
+
+    def _pieces(self, sub: np.ndarray, local: np.ndarray, side: np.ndarray) -> list[np.ndarray]:
+        """Connected pieces of the two sides (local node positions), tiny ones returned to the other side."""
+        label, structure = self._ndimage.label, self._structure
+        vol = np.zeros(sub.shape, dtype=bool)
+        at = (local[:, 0], local[:, 1], local[:, 2])
+        side = side.copy()
+        for _ in range(2):
+            flip = np.zeros(side.size, dtype=bool)
+            for s in (0, 1):
+                vol[...] = False
+                vol[at] = side == s
+                comp, count = label(vol, structure=structure)
+                c = comp[at]
+                sizes = np.bincount(c, minlength=count + 1)
+                flip |= (side == s) & (sizes[c] < self.min_nodes)
+            if not np.any(flip):
+                break
+            side[flip] = 1 - side[flip]
+        pieces = []
+        for s in (0, 1):
+            vol[...] = False
+            vol[at] = side == s
+            comp, count = label(vol, structure=structure)
+            c = comp[at]
+            for j in range(1, count + 1):
+                pieces.append(np.flatnonzero(c == j))
+        if len(pieces) < 2:
+            return pieces
+        keep = np.array([q.size for q in pieces]) >= self.min_nodes
+        if np.count_nonzero(keep) < 2:
+            return []
+        small = [q for q, k in zip(pieces, keep) if not k]
+        pieces = [q for q, k in zip(pieces, keep) if k]
+        if small:  # still tiny after the flips (a sliver touching neither side): join the largest piece
+            big = int(np.argmax([q.size for q in pieces]))
+            pieces[big] = np.sort(np.concatenate([pieces[big]] + small))
+        return pieces
+
+    # ---------------------------------------------------------------- the hierarchy
+    def run(self, target: int, auto: bool, max_regions: int, threshold: float, progress: Progress | None = None):
+        """Split until ``target`` regions, and with ``auto`` until the gain rule stops.
+
+        Returns
+        -------
+        states : list of (n,) int64 arrays
+            The partition after 0, 1, 2, … splits (region ids, not renumbered).
+        gains : list of float
+            Energy drop of each split.
+        auto_state : int or None
+            Index in ``states`` chosen by the automatic rule: the last partition before
+            the best available gain fell below ``threshold`` × (data term of Ω as one
+            region), or the first with at least ``max_regions`` regions.
+        """
+        states = [self.labels.copy()]
+        gains: list[float] = []
+        auto_state = None
+        limit = self.data_weight * self.total_sse * threshold
+        goal = max(target, max_regions if auto else 0)
+        while True:
+            n_regions = len(self.regions)
+            if auto and auto_state is None and n_regions >= max_regions:
+                auto_state = len(states) - 1
+            if n_regions >= target and (not auto or auto_state is not None):
+                break
+            best_r, best = None, None
+            for r in sorted(self.regions):
+                c = self._candidate(r)
+                if c is not None and (best is None or c.gain > best.gain):
+                    best_r, best = r, c
+            if auto and auto_state is None and (best is None or best.gain < limit):
+                auto_state = len(states) - 1
+                if n_regions >= target:
+                    break
+            if best is None or best.gain <= 0:
+                break
+            del self.regions[best_r]
+            self._candidates.pop(best_r, None)
+            for q in best.parts:
+                self.regions[self._next_id] = q
+                self.labels[q] = self._next_id
+                self._next_id += 1
+            states.append(self.labels.copy())
+            gains.append(best.gain)
+            if progress is not None:
+                progress(min(len(self.regions) / max(goal, 1), 1.0), f"{len(self.regions)} regions")
+        if auto and auto_state is None:
+            auto_state = len(states) - 1
+        return states, gains, auto_state
+
+    def merge_to(self, labels: np.ndarray, k: int) -> tuple[np.ndarray, int]:
+        """Merge regions of ``labels`` until ``k`` are left: the adjacent pair of least energy increase.
+
+        The increase of merging a and b is ``n_a n_b / (n_a + n_b) ‖c_a − c_b‖² − cut_ab``
+        (data term up, the cut between them gone).  Returns the labels 0..k−1 and the
+        number of merges.
+        """
+        lab, _ = _renumber(labels)
+        lab = lab.astype(np.int64)
+        merges = 0
+        feats = self.feats
+        while lab.max() + 1 > k:
+            m = int(lab.max()) + 1
+            counts = np.bincount(lab, minlength=m).astype(np.float64)
+            sums = np.stack([np.bincount(lab, weights=f, minlength=m) for f in feats.T], axis=1)
+            means = sums / counts[:, None]
+            adj = _face_adjacency(self.mask, lab, m).astype(np.float64)
+            d2 = ((means[:, None, :] - means[None, :, :]) ** 2).sum(axis=2)
+            cost = self.data_weight * counts[:, None] * counts[None, :] / (counts[:, None] + counts[None, :]) * d2 - adj
+            allowed = adj > 0
+            if not np.any(allowed):  # nothing adjacent (pieces of Ω): the closest means
+                allowed = ~np.eye(m, dtype=bool)
+            cost = np.where(allowed, cost, np.inf)
+            np.fill_diagonal(cost, np.inf)
+            a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
+            lab[lab == max(a, b)] = min(a, b)
+            lab, _ = _renumber(lab)
+            lab = lab.astype(np.int64)
+            merges += 1
+        return lab, merges
+
+
+# --------------------------------------------------------------------------- coherent parts
+
+
+def knn_graph(points: np.ndarray, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Edges ``(rows, cols)`` of the k-nearest-neighbour graph of ``points`` (each point to its k nearest)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    kk = min(k + 1, n)
+    _, nb = cKDTree(pts).query(pts, k=kk)
+    nb = nb.reshape(n, kk)
+    rows = np.repeat(np.arange(n, dtype=np.int64), kk - 1)
+    cols = nb[:, 1:].reshape(-1).astype(np.int64)
+    return rows, cols
+
+
+def _pieces_of_labels(n: int, rows: np.ndarray, cols: np.ndarray, labels: np.ndarray) -> tuple[int, np.ndarray]:
+    from scipy.sparse.csgraph import connected_components
+
+    same = labels[rows] == labels[cols]
+    g = sp.coo_matrix((np.ones(int(np.count_nonzero(same)), dtype=np.int8), (rows[same], cols[same])), shape=(n, n))
+    return connected_components(g.tocsr(), directed=False)
+
+
+def coherent_parts(
+    labels: np.ndarray, graph: tuple[np.ndarray, np.ndarray], min_points: int, max_rounds: int = 50
+) -> tuple[np.ndarray, dict]:
+    """Merge every connected piece of a label smaller than ``min_points`` into its largest neighbour.
+
+    Pieces are the connected components of the graph restricted to edges whose two
+    ends carry the same label.  In each round every small piece that has a neighbouring
+    piece takes the label of its largest neighbour (ties: the neighbour with the lower
+    component number) — only neighbours larger than itself, or of equal size and lower
+    number, so that no two pieces swap labels; chains are followed to their end.  The
+    pieces are recomputed and the rounds repeat until no small piece with a neighbour
+    is left.  A piece with no neighbour at all (a separate part of the cloud) stays.
+
+    Parameters
+    ----------
+    labels : (n,) int array
+    graph : (rows, cols)
+        Edges of a neighbourhood graph of the n points (e.g. :func:`knn_graph`).
+    min_points : int
+        Pieces with fewer points are merged.
+
+    Returns
+    -------
+    labels : (n,) int64
+        The cleaned labels (values taken from the input's; none new).
+    info : dict
+        ``merged_pieces``, ``merged_points`` (points whose label changed),
+        ``pieces`` (connected pieces left), ``rounds``, ``min_points``.
+    """
+    rows, cols = graph
+    lab = np.asarray(labels, dtype=np.int64).copy()
+    n = lab.size
+    original = lab.copy()
+    merged_pieces = 0
+    rounds = 0
+    count, comp = _pieces_of_labels(n, rows, cols, lab)
+    while rounds < max_rounds:
+        sizes = np.bincount(comp, minlength=count)
+        small = sizes < min_points
+        if not np.any(small):
+            break
+        a, b = comp[rows], comp[cols]
+        cross = a != b
+        a, b = np.concatenate([a[cross], b[cross]]), np.concatenate([b[cross], a[cross]])
+        # only towards a larger piece (or equal size and lower number): no cycles
+        up = small[a] & ((sizes[b] > sizes[a]) | ((sizes[b] == sizes[a]) & (b < a)))
+        a, b = a[up], b[up]
+        if a.size == 0:
+            break
+        order = np.lexsort((b, -sizes[b], a))
+        a, b = a[order], b[order]
+        first = np.ones(a.size, dtype=bool)
+        first[1:] = a[1:] != a[:-1]
+        target = np.arange(count)
+        target[a[first]] = b[first]
+        for _ in range(count):  # follow the chains (each step goes to a strictly larger key)
+            nxt = target[target]
+            if np.array_equal(nxt, target):
+                break
+            target = nxt
+        piece_label = np.empty(count, dtype=np.int64)
+        piece_label[comp] = lab
+        merged_pieces += int(np.count_nonzero(target != np.arange(count)))
+        lab = piece_label[target[comp]]
+        count, comp = _pieces_of_labels(n, rows, cols, lab)
+        rounds += 1
+    info = {
+        "merged_pieces": merged_pieces,
+        "merged_points": int(np.count_nonzero(lab != original)),
+        "pieces": int(count),
+        "rounds": rounds,
+        "min_points": int(min_points),
+    }
+    return lab, info
+
+
 # --------------------------------------------------------------------------- pipeline stage
 
 
@@ -853,6 +1243,296 @@ def _renumber(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     remap = np.full(counts.size, -1, dtype=np.int64)
     remap[order] = np.arange(order.size)
     return remap[labels].astype(np.int32), order
+
+
+def auto_modes(regions: int | str, k: int, params: SegmentationParams) -> list[int]:
+    """The modes ``modes='auto'`` picks (1-based over the non-constant eigenfunctions).
+
+    Rule: Algorithm 1 (2 regions) uses mode 1 and Algorithm 2 (4 regions) modes 1 and
+    2, as in the paper; recursive splits use the first ``max(K − 1, 2)`` modes (K − 1
+    eigenvectors separate K clusters in spectral clustering), with ``regions='auto'``
+    the first ``max_regions − 1``, at most the ``k − 1`` the eigen stage computed.
+    """
+    if params.algorithm == "paper" and regions in (2, 4):
+        return [1] if regions == 2 else [1, 2]
+    want = params.max_regions - 1 if regions == "auto" else max(int(regions) - 1, 2)
+    return list(range(1, max(min(want, k - 1), 1) + 1))
+
+
+def _mode_weights(eigenvalues: np.ndarray, modes: Sequence[int], weighting: str) -> np.ndarray:
+    """√(λ_first/λ_j) per mode ('eigenvalue') or ones ('none'); λ_first the smallest positive one used."""
+    if weighting == "none":
+        return np.ones(len(modes))
+    lam = np.asarray(eigenvalues, dtype=np.float64)[list(modes)]
+    positive = lam[lam > 0]
+    if positive.size == 0:
+        return np.ones(len(modes))
+    ref = positive.min()
+    return np.sqrt(ref / np.maximum(lam, ref))
+
+
+class _StageContext:
+    """What every segmentation of one (density, eigen) pair shares: Ω, the node order, the point map."""
+
+    def __init__(self, dens, eig):
+        from scipy.spatial import cKDTree
+
+        self.dens, self.eig = dens, eig
+        grid = eig.grid
+        self.omega_index = np.asarray(eig.omega_index, dtype=np.int64)
+        if self.omega_index.size == 0:
+            raise NumericalError("Ω has no grid nodes: nothing to segment")
+        mask = np.zeros(grid.n_nodes, dtype=bool)
+        mask[self.omega_index] = True
+        self.mask = mask.reshape(grid.shape)
+        self.order = np.argsort(self.omega_index, kind="stable")  # eig order -> C order
+        coords = grid.node_coordinates(self.omega_index)
+        self.points = np.asarray(dens.points, dtype=np.float64)
+        _, self.nearest = cKDTree(coords).query(self.points, k=1)
+        self.inverse = np.asarray(dens.inverse)
+        self.k = int(eig.node_values.shape[1])
+        self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
+        feats, rms = _normalise(raw)
+        if weights is not None:
+            feats = feats * weights
+        return feats, rms
+
+    def graph(self, knn: int) -> tuple[np.ndarray, np.ndarray]:
+        if knn not in self._graphs:
+            self._graphs[knn] = knn_graph(self.points, knn)
+        return self._graphs[knn]
+
+
+def _check_modes(modes: Sequence[int], k: int) -> None:
+    bad = [m for m in modes if m < 1 or m >= k]
+    if bad:
+        raise InputError(
+            f"modes {bad} not available: the eigen stage computed modes 1..{k - 1}",
+            code="invalid_parameters",
+            where="segmentation.modes",
+        )
+
+
+def _finish(
+    ctx: _StageContext,
+    params: SegmentationParams,
+    codes: np.ndarray,
+    feats: np.ndarray,
+    rms: np.ndarray,
+    modes: list[int],
+    solve: dict,
+    seconds: dict,
+):
+    """Node codes (C order) → SegmentationResult: renumbering, points, coherent parts, stats."""
+    from .pipeline import SegmentationResult
+
+    t0 = time.perf_counter()
+    sorted_labels, _ = _renumber(codes)
+    node_labels = np.empty_like(sorted_labels)
+    node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
+    distinct = node_labels[ctx.nearest].astype(np.int64)
+    n_regions = int(sorted_labels.max()) + 1
+    graph = ctx.graph(params.cleanup_knn)
+    min_points = int(np.ceil(params.cleanup_fraction * distinct.size))
+    if params.cleanup and min_points > 1:
+        distinct, cleanup = coherent_parts(distinct, graph, min_points)
+    else:
+        count, _ = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
+        cleanup = {"merged_pieces": 0, "merged_points": 0, "pieces": int(count), "rounds": 0, "min_points": 0}
+    cleanup["enabled"] = bool(params.cleanup)
+    cleanup["knn"] = int(params.cleanup_knn)
+    _, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
+    labels = distinct[ctx.inverse].astype(np.int32)
+    t1 = time.perf_counter()
+
+    node_counts = np.bincount(sorted_labels, minlength=n_regions)
+    point_counts = np.bincount(labels, minlength=n_regions)
+    first_piece = np.zeros(int(piece.max()) + 1 if piece.size else 0, dtype=np.int64)
+    first_piece[piece] = distinct
+    parts_per_region = np.bincount(first_piece, minlength=n_regions)
+    regions = []
+    for r in range(n_regions):
+        sel = sorted_labels == r
+        regions.append(
+            {
+                "label": r,
+                "points": int(point_counts[r]),
+                "nodes": int(node_counts[r]),
+                "parts": int(parts_per_region[r]),
+                "mean_F": [float(v) for v in feats[sel].mean(axis=0)],
+            }
+        )
+    stats = {
+        "nodes": int(ctx.omega_index.size),
+        "regions_requested": params.regions,
+        "regions_found": n_regions,
+        "regions_with_points": int(np.count_nonzero(point_counts)),
+        "parts": int(cleanup["pieces"]),
+        "algorithm": solve["algorithm"],
+        "mode_rms": [float(v) for v in rms],
+        "cleanup": cleanup,
+        **{key: value for key, value in solve.items() if key not in ("algorithm", "energies", "iterations", "stop_reason")},
+        **seconds,
+        "seconds_map": t1 - t0,
+    }
+    stats["seconds"] = sum(v for key, v in stats.items() if key.startswith("seconds_") and key != "seconds_per_iteration")
+    log.info(
+        "segmentation: %d regions, %d parts (%d pieces / %d points merged), %d iterations (%s), %.3f s",
+        n_regions,
+        cleanup["pieces"],
+        cleanup["merged_pieces"],
+        cleanup["merged_points"],
+        solve["iterations"],
+        solve["stop_reason"],
+        stats["seconds"],
+    )
+    return SegmentationResult(
+        labels=labels,
+        node_labels=node_labels.astype(np.int32),
+        energies=np.asarray(solve["energies"], dtype=np.float64),
+        iterations=int(solve["iterations"]),
+        stop_reason=str(solve["stop_reason"]),
+        regions=regions,
+        modes=list(modes),
+        stats=stats,
+    )
+
+
+def segment_eigenfunctions_many(
+    dens,
+    eig,
+    params: SegmentationParams,
+    regions: Sequence[int | str],
+    progress: Progress | None = None,
+) -> list:
+    """Segmentations of one eigen stage for several region counts, sharing the work.
+
+    Every requested count is segmented as :func:`segment_eigenfunctions` would with
+    ``params.model_copy(update={'regions': r})``; the requests served by recursive
+    splits with the same modes share one run of the splitting (each K is a partition
+    of the same greedy hierarchy, brought to exactly K by merges if a split made more
+    pieces), and all share the map from points to nodes and the k-nearest-neighbour
+    graph of the clean-up.
+
+    Parameters
+    ----------
+    dens, eig : DensityResult, EigenResult
+    params : SegmentationParams
+        Everything but ``regions``.
+    regions : sequence of int or 'auto'
+    progress : callable, optional
+
+    Returns
+    -------
+    list of SegmentationResult, one per entry of ``regions``.
+    """
+    report = progress if progress is not None else (lambda f, m: None)
+    ctx = _StageContext(dens, eig)
+    requests = [params.model_copy(update={"regions": r}) for r in regions]
+    results: list = [None] * len(requests)
+    groups: dict[tuple, list[int]] = {}
+    paper: list[tuple[int, list[int]]] = []
+    for i, p in enumerate(requests):
+        modes = p.effective_modes if p.modes != "auto" else auto_modes(p.regions, ctx.k, p)
+        _check_modes(modes, ctx.k)
+        if p.uses_paper_algorithm:
+            paper.append((i, modes))
+        else:
+            groups.setdefault(tuple(modes), []).append(i)
+    n_tasks = len(paper) + len(groups)
+
+    def part(task: int) -> Progress:  # progress of one task within its share of [0, 0.95]
+        lo, width = 0.95 * task / n_tasks, 0.95 / n_tasks
+        return lambda f, m: report(lo + width * min(max(f, 0.0), 1.0), m)
+
+    for task, (i, modes) in enumerate(paper):
+        results[i] = _paper_segmentation(ctx, requests[i], modes, part(task))
+    for gi, (modes, members) in enumerate(groups.items()):
+        t0 = time.perf_counter()
+        p0 = requests[members[0]]
+        weights = _mode_weights(eig.eigenvalues, modes, p0.mode_weighting)
+        feats, rms = ctx.features(modes, weights)
+        splitter = _RecursiveSplitter(feats, ctx.mask, np.asarray(dens.phi, dtype=np.float64), p0)
+        fixed = [int(requests[i].regions) for i in members if requests[i].regions != "auto"]
+        auto = any(requests[i].regions == "auto" for i in members)
+        states, gains, auto_state = splitter.run(
+            max(fixed, default=1),
+            auto,
+            p0.max_regions,
+            p0.split_threshold,
+            progress=part(len(paper) + gi),
+        )
+        t1 = time.perf_counter()
+        counts = [int(np.unique(s).size) for s in states]
+        energy = splitter.total_sse - np.concatenate([[0.0], np.cumsum(gains)])
+        for i in members:
+            t2 = time.perf_counter()
+            p = requests[i]
+            if p.regions == "auto":
+                s = int(auto_state)
+                target = min(counts[s], p.max_regions)
+                reason = "auto"
+            else:
+                target = int(p.regions)
+                reachable = [j for j, c in enumerate(counts) if c >= target]
+                s = reachable[0] if reachable else len(states) - 1
+                reason = "regions" if reachable else "no_split"
+            codes, merges = splitter.merge_to(states[s], target)
+            solve = {
+                "algorithm": "recursive",
+                "energies": energy[: s + 1],
+                "iterations": splitter.iterations,
+                "stop_reason": reason,
+                "splits": s,
+                "merges": merges,
+                "split_gains": [float(g / splitter.total_sse) for g in gains[:s]],
+                "mode_weights": [float(w) for w in weights],
+            }
+            seconds = {"seconds_solve": (t1 - t0) / len(members), "seconds_merge": time.perf_counter() - t2}
+            results[i] = _finish(ctx, p, codes, feats, rms, list(modes), solve, seconds)
+    report(1.0, "segmentation done")
+    return results
+
+
+def _paper_segmentation(ctx: _StageContext, params: SegmentationParams, modes: list[int], report: Progress):
+    """Algorithm 1 (2 regions) or 2 (4 regions) on the whole of Ω."""
+    t0 = time.perf_counter()
+    feats, rms = ctx.features(modes)
+    weights = params.weights if params.weights is not None else [1.0] * params.regions
+    report(0.02, "initial partition")
+    init = initial_labels(feats, params.regions, params.init, ctx.mask)
+    t1 = time.perf_counter()
+    solver = split_bregman_two_phase if params.regions == 2 else split_bregman_four_phase
+    codes, _psi, hist = solver(
+        feats,
+        ctx.mask,
+        ctx.dens.phi,
+        weights=weights,
+        mu=params.mu,
+        tol=params.tol,
+        max_iter=params.max_iter,
+        stable_iter=params.stable_iter,
+        init_labels=init,
+        boundary=params.boundary,
+        return_history=True,
+        progress=lambda f, m: report(0.05 + 0.85 * f, m),
+    )
+    t2 = time.perf_counter()
+    solve = {
+        "algorithm": "paper",
+        "energies": hist["energies"],
+        "iterations": int(hist["iterations"]),
+        "stop_reason": str(hist["stop_reason"]),
+    }
+    seconds = {
+        "seconds_init": t1 - t0,
+        "seconds_solve": t2 - t1,
+        "seconds_per_iteration": (t2 - t1) / max(hist["iterations"], 1),
+    }
+    return _finish(ctx, params, codes, feats, rms, modes, solve, seconds)
 
 
 def segment_eigenfunctions(
@@ -868,9 +1548,11 @@ def segment_eigenfunctions(
         Stage 2: ``node_values[:, j]`` is eigenfunction j at the nodes
         ``omega_index`` of Ω (j = 0 the constant mode).
     params : SegmentationParams
-        ``regions`` (2 → Algorithm 1, 4 → Algorithm 2), ``modes`` (1-based over the
-        non-constant eigenfunctions: mode m is column m), ``weights``, ``mu``,
-        ``tol``, ``max_iter``, ``stable_iter``, ``init`` and ``boundary``.
+        ``regions`` (2 → Algorithm 1, 4 → Algorithm 2, any other K or 'auto' →
+        recursive two-region splits, see :class:`_RecursiveSplitter`), ``modes``
+        (1-based over the non-constant eigenfunctions: mode m is column m; 'auto' →
+        :func:`auto_modes`), ``weights``, ``mu``, ``tol``, ``max_iter``,
+        ``stable_iter``, ``init``, ``boundary``, the clean-up options.
     progress : callable, optional
         ``progress(fraction, message)`` with fraction in [0, 1].
 
@@ -879,9 +1561,14 @@ def segment_eigenfunctions(
     SegmentationResult
         ``node_labels`` per node of Ω and ``labels`` per input point (input order),
         0..R−1 with 0 the largest region by node count (empty regions dropped);
-        ``regions`` [{label, points, nodes, mean_F}] with ``mean_F`` the region
-        mean of the normalised modes (unit RMS over Ω); ``energies``,
-        ``iterations``, ``stop_reason``, ``modes`` and ``stats`` (seconds, sizes).
+        ``regions`` [{label, points, nodes, parts, mean_F}] with ``points`` counted
+        after the clean-up, ``parts`` the connected pieces of the label on the
+        points' k-nearest-neighbour graph and ``mean_F`` the region mean of the
+        (normalised, weighted) modes; ``energies``, ``iterations``, ``stop_reason``
+        ('tol', 'stable_labels', 'max_iter' for Algorithms 1/2; 'regions', 'auto' or
+        'no_split' for recursive splits), ``modes`` and ``stats`` (seconds, sizes,
+        ``cleanup`` = {merged_pieces, merged_points, pieces, min_points, …},
+        ``parts``).
 
     Notes
     -----
@@ -890,101 +1577,9 @@ def segment_eigenfunctions(
     takes the label of the grid node of Ω nearest to it (Euclidean distance,
     ``scipy.spatial.cKDTree``) — the paper's voxel-to-vertex correspondence; the
     distinct points are looked up once and the labels spread to duplicates through
-    ``dens.inverse``.
+    ``dens.inverse``.  Then, with ``cleanup`` (default), the coherent-parts clean-up
+    (:func:`coherent_parts`) runs on the k-nearest-neighbour graph of the distinct
+    points; ``node_labels`` are the solver's, before it.
     """
-    from scipy.spatial import cKDTree
-
-    from .pipeline import SegmentationResult
-
     report = progress if progress is not None else (lambda f, m: None)
-    t0 = time.perf_counter()
-    modes = params.effective_modes
-    k = eig.node_values.shape[1]
-    bad = [m for m in modes if m < 1 or m >= k]
-    if bad:
-        raise InputError(
-            f"modes {bad} not available: the eigen stage computed modes 1..{k - 1}",
-            code="invalid_parameters",
-            where="segmentation.modes",
-        )
-    grid = eig.grid
-    omega_index = np.asarray(eig.omega_index, dtype=np.int64)
-    if omega_index.size == 0:
-        raise NumericalError("Ω has no grid nodes: nothing to segment")
-    mask = np.zeros(grid.n_nodes, dtype=bool)
-    mask[omega_index] = True
-    mask = mask.reshape(grid.shape)
-    order = np.argsort(omega_index, kind="stable")
-    feats_raw = np.asarray(eig.node_values, dtype=np.float64)[:, modes][order]
-    feats, rms = _normalise(feats_raw)
-    weights = params.weights if params.weights is not None else [1.0] * params.regions
-    report(0.02, "initial partition")
-    init = initial_labels(feats, params.regions, params.init, mask)
-    t1 = time.perf_counter()
-    solver = split_bregman_two_phase if params.regions == 2 else split_bregman_four_phase
-    codes, _psi, hist = solver(
-        feats,
-        mask,
-        dens.phi,
-        weights=weights,
-        mu=params.mu,
-        tol=params.tol,
-        max_iter=params.max_iter,
-        stable_iter=params.stable_iter,
-        init_labels=init,
-        boundary=params.boundary,
-        return_history=True,
-        progress=lambda f, m: report(0.05 + 0.85 * f, m),
-    )
-    t2 = time.perf_counter()
-    report(0.9, "labels to points")
-    sorted_labels, _ = _renumber(codes)
-    node_labels = np.empty_like(sorted_labels)
-    node_labels[order] = sorted_labels  # back to the order of eig.omega_index
-    coords = grid.node_coordinates(omega_index)
-    _, nearest = cKDTree(coords).query(np.asarray(dens.points, dtype=np.float64), k=1)
-    labels = node_labels[nearest][np.asarray(dens.inverse)].astype(np.int32)
-    t3 = time.perf_counter()
-
-    n_regions = int(sorted_labels.max()) + 1
-    node_counts = np.bincount(sorted_labels, minlength=n_regions)
-    point_counts = np.bincount(labels, minlength=n_regions)
-    regions = []
-    for r in range(n_regions):
-        sel = sorted_labels == r
-        regions.append(
-            {
-                "label": r,
-                "points": int(point_counts[r]),
-                "nodes": int(node_counts[r]),
-                "mean_F": [float(v) for v in feats[sel].mean(axis=0)],
-            }
-        )
-    stats = {
-        "nodes": int(omega_index.size),
-        "regions_found": n_regions,
-        "mode_rms": [float(v) for v in rms],
-        "seconds_init": t1 - t0,
-        "seconds_solve": t2 - t1,
-        "seconds_map": t3 - t2,
-        "seconds": t3 - t0,
-        "seconds_per_iteration": (t2 - t1) / max(hist["iterations"], 1),
-    }
-    report(1.0, "segmentation done")
-    log.info(
-        "segmentation: %d regions, %d iterations (%s), %.3f s",
-        n_regions,
-        hist["iterations"],
-        hist["stop_reason"],
-        stats["seconds"],
-    )
-    return SegmentationResult(
-        labels=labels,
-        node_labels=node_labels.astype(np.int32),
-        energies=hist["energies"],
-        iterations=int(hist["iterations"]),
-        stop_reason=str(hist["stop_reason"]),
-        regions=regions,
-        modes=list(modes),
-        stats=stats,
-    )
+    return segment_eigenfunctions_many(dens, eig, params, [params.regions], progress=report)[0]

@@ -10,7 +10,14 @@
   ``broker_transport_options`` (where kombu's Redis transport reads it for the queue)
   and ``result_backend_transport_options`` (where Celery's Redis backend reads it);
 * one queue per stage (``density``, ``eigensolve``, ``segmentation``), so that
-  eigensolve workers can run on bigger machines: ``volseg worker --queues eigensolve``.
+  eigensolve workers can run on bigger machines: ``volseg worker --queues eigensolve``;
+* shutdown: ``volseg worker`` maps SIGTERM to Celery's cold shutdown with a *soft* phase
+  (``REMAP_SIGTERM=SIGQUIT``, ``worker_soft_shutdown_timeout`` = ``VOLSEG_WORKER_SHUTDOWN_TIMEOUT``):
+  the worker stops taking messages, gives the running stage that long to finish, then stops
+  it and hands its (unacknowledged) message back to the queue for another worker;
+* Redis outages: the worker reconnects for ever (``broker_connection_max_retries=None``), and
+  its publishes (the next stage of a chain, retries) wait up to two minutes for Redis to come
+  back instead of failing at once.
 
 The API builds its own instance with :func:`make_celery` (it only sends tasks by
 name and pings workers; it never imports the numerical core); the workers run the
@@ -44,7 +51,14 @@ def make_celery(settings: Settings | None = None, *, include_tasks: bool = False
     app = Celery("volseg", include=["worker.tasks"] if include_tasks else [])
     # global_keyprefix namespaces every key Celery writes (queues, unacked set, pub/sub channels,
     # results) under "<key_prefix>:", beside our own job records and locks.
-    transport_options = {"visibility_timeout": s.visibility_timeout, "global_keyprefix": f"{s.key_prefix}:"}
+    transport_options = {
+        "visibility_timeout": s.visibility_timeout,
+        "global_keyprefix": f"{s.key_prefix}:",
+        # look for messages of dead workers (unacknowledged for longer than the visibility timeout)
+        # every 10 s, not every 10 × 10 s (kombu's default throttle)
+        "unacked_restore_interval": 10,
+        "unacked_restore_throttle": 1,
+    }
     app.conf.update(
         broker_url=url,
         result_backend=url,
@@ -76,8 +90,18 @@ def make_celery(settings: Settings | None = None, *, include_tasks: bool = False
         task_routes={TASK_NAMES[st]: {"queue": st, "routing_key": st} for st in STAGES},
         task_create_missing_queues=False,
         broker_pool_limit=10,
+        # shutdown: a bounded warm phase, then the running stage goes back to the queue
+        worker_soft_shutdown_timeout=s.worker_shutdown_timeout,
+        worker_enable_soft_shutdown_on_idle=False,
+        worker_cancel_long_running_tasks_on_connection_loss=False,
     )
     return app
 
 
 app = make_celery(include_tasks=True)
+# The workers' own settings: ride out a Redis restart rather than give up.
+app.conf.update(
+    broker_connection_max_retries=None,
+    task_publish_retry=True,
+    task_publish_retry_policy={"max_retries": 120, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 1.0},
+)

@@ -53,7 +53,7 @@ def test_unknown_route_and_method(client):
 @pytest.mark.parametrize(
     "spec, field",
     [
-        ({"segmentation": {"regions": 3}}, "spec.segmentation.regions"),
+        ({"segmentation": {"regions": 1}}, "spec.segmentation.regions"),
         ({"segmentation": {"mu": -1}}, "spec.segmentation.mu"),
         ({"grid": {"resolution": 2}}, "spec.grid.resolution"),
         ({"grid": {"colour": "red"}}, "spec.grid.colour"),
@@ -73,7 +73,7 @@ def test_bad_spec_is_422_naming_the_field(client, dumbbell_cloud, spec, field):
 
 def test_bad_spec_in_the_multipart_form_is_422(client, dumbbell):
     data, _ = dumbbell
-    r = client.post("/v1/jobs", files={"cloud": ("d.ply", data)}, data={"spec": '{"segmentation": {"regions": 5}}'})
+    r = client.post("/v1/jobs", files={"cloud": ("d.ply", data)}, data={"spec": '{"segmentation": {"regions": 65}}'})
     body = problem(r, 422, "validation_error")
     assert body["errors"][0]["field"] == "spec.segmentation.regions"
     body = problem(client.post("/v1/jobs", files={"cloud": ("d.ply", data)}, data={"spec": "{not json"}), 422)

@@ -1,0 +1,323 @@
+"""Issue 5: any number of regions, automatic K and modes, coherent parts, the surface baseline and the
+Princeton-benchmark harness (``volseg evaluate``).
+
+The synthetic tests use ``volseg.shapes.balls_in_a_row``: K balls on a line joined by thin bars, whose
+ground truth is the ball of each point.  The benchmark tests run a few small PSB models end to end and
+skip when ``../shared/data/psb`` is absent.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from volseg import shapes
+from volseg.params import EigenParams, GridParams, SegmentationParams, Spec
+from volseg.pipeline import compute_density, compute_eigen, compute_segmentation
+from volseg.segment import coherent_parts, knn_graph, segment_eigenfunctions_many
+
+try:
+    from tests.conftest import shared_path
+except ImportError:  # pragma: no cover - depends on how pytest was started
+    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
+    _mod = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(_mod)
+    shared_path = _mod.shared_path
+
+#: A grid a little coarser than the default: the tests stay fast, the balls stay resolved.
+GRID = GridParams(spacing_factor=1.1)
+
+
+def by_ball_accuracy(labels: np.ndarray, truth: np.ndarray) -> float:
+    """Share of points whose label's majority ball is their ball, with distinct labels for distinct balls.
+
+    Every label is matched to the ball most of its points lie on; two labels matched to the same ball
+    count only once (the larger), so a K-region result must split the balls one to one to score 1.
+    """
+    labels = np.asarray(labels)
+    best: dict[int, int] = {}
+    for lab in np.unique(labels):
+        counts = np.bincount(truth[labels == lab], minlength=int(truth.max()) + 1)
+        ball = int(np.argmax(counts))
+        best[ball] = max(best.get(ball, 0), int(counts[ball]))
+    return sum(best.values()) / labels.size
+
+
+@pytest.fixture(scope="module")
+def chains():
+    """Density and eigen stage of chains of 3, 4 and 5 balls (computed once for the module)."""
+    out = {}
+    for count in (3, 4, 5):
+        pts = shapes.balls_in_a_row(n=900 * count, count=count, seed=count)
+        dens = compute_density(pts, grid=GRID)
+        out[count] = (pts, dens, compute_eigen(dens, EigenParams(k=10)))
+    return out
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def test_regions_and_modes_validate_and_serialise():
+    for regions in (2, 3, 7, 64, "auto"):
+        spec = Spec.model_validate({"segmentation": {"regions": regions}})
+        again = Spec.model_validate_json(spec.model_dump_json())
+        assert again == spec and again.segmentation.regions == regions
+    assert SegmentationParams().modes == "auto" and SegmentationParams(modes=None).modes == "auto"
+    assert SegmentationParams(regions=2).effective_modes == [1]
+    assert SegmentationParams(regions=4).effective_modes == [1, 2]
+    assert SegmentationParams(regions=5).effective_modes is None  # depends on the eigen stage
+    for bad in (1, 0, 65, "three", True, 2.5):
+        with pytest.raises(ValueError) as info:
+            SegmentationParams(regions=bad)
+        assert info.value.errors()[0]["loc"] == ("regions",)
+    with pytest.raises(ValueError):
+        SegmentationParams(regions=3, weights=[1, 1, 1])  # weights are for Algorithms 1 and 2
+    with pytest.raises(ValueError):
+        Spec.model_validate({"eigen": {"k": 4}, "segmentation": {"modes": [5]}})
+    assert Spec.model_validate({"eigen": {"k": 4}, "segmentation": {"regions": 9}}).segmentation.regions == 9
+
+
+# --------------------------------------------------------------------------- any K, auto K
+
+
+@pytest.mark.parametrize("count", [3, 4, 5])
+def test_any_k_gives_k_regions_one_per_ball(chains, count):
+    pts, dens, eig = chains[count]
+    res = compute_segmentation(dens, eig, SegmentationParams(regions=count, algorithm="recursive"))
+    truth = shapes.ball_of(pts, count)
+    assert len(res.regions) == count and np.unique(res.labels).size == count
+    assert res.stop_reason == "regions" and res.stats["algorithm"] == "recursive"
+    assert by_ball_accuracy(res.labels, truth) >= 0.9
+    assert res.stats["parts"] == count  # every region one coherent part
+
+
+def test_paper_algorithms_stay_for_two_and_four(chains):
+    pts, dens, eig = chains[4]
+    two, four = segment_eigenfunctions_many(dens, eig, SegmentationParams(), [2, 4])
+    assert two.stats["algorithm"] == "paper" and two.modes == [1] and len(two.regions) == 2
+    assert four.stats["algorithm"] == "paper" and four.modes == [1, 2] and len(four.regions) == 4
+    assert by_ball_accuracy(four.labels, shapes.ball_of(pts, 4)) >= 0.9
+
+
+def test_auto_k_finds_the_balls(chains):
+    for count in (3, 4, 5):
+        pts, dens, eig = chains[count]
+        res = compute_segmentation(dens, eig, SegmentationParams(regions="auto"))
+        assert res.stop_reason == "auto"
+        assert len(res.regions) == count, (count, res.stats["split_gains"])
+        assert by_ball_accuracy(res.labels, shapes.ball_of(pts, count)) >= 0.9
+
+
+def test_many_shares_one_hierarchy_and_matches_single_runs(chains):
+    pts, dens, eig = chains[5]
+    params = SegmentationParams(algorithm="recursive")
+    many = segment_eigenfunctions_many(dens, eig, params, [3, 5, "auto"])
+    for regions, res in zip([3, 5, "auto"], many):
+        single = compute_segmentation(dens, eig, params.model_copy(update={"regions": regions}))
+        assert np.array_equal(single.labels, res.labels)
+    assert [len(r.regions) for r in many[:2]] == [3, 5]
+
+
+# --------------------------------------------------------------------------- coherent parts
+
+
+def _two_halves_with_islands(seed=0):
+    rng = np.random.default_rng(seed)
+    pts = shapes.sphere(3000, seed=seed)
+    truth = (pts[:, 0] > 0).astype(np.int64)
+    labels = truth.copy()
+    # stray single points and one island of ~15 points on the wrong side
+    stray = rng.choice(np.flatnonzero(pts[:, 0] < -0.3), 12, replace=False)  # away from the cut
+    labels[stray] = 1
+    centre = pts[np.flatnonzero(truth == 1)[0]]
+    island = np.argsort(np.linalg.norm(pts - centre, axis=1))[:15]
+    labels[island] = 2
+    return pts, truth, labels, stray, island
+
+
+def test_cleanup_merges_islands_into_their_surroundings():
+    pts, truth, labels, stray, island = _two_halves_with_islands()
+    graph = knn_graph(pts, 8)
+    cleaned, info = coherent_parts(labels, graph, min_points=30)
+    assert np.array_equal(cleaned, truth)
+    assert info["pieces"] == 2 and info["merged_points"] == len(stray) + len(island)
+    assert info["merged_pieces"] >= len(stray) // 2  # neighbouring strays may form one piece
+    # nothing to do: unchanged
+    again, info2 = coherent_parts(cleaned, graph, min_points=30)
+    assert np.array_equal(again, cleaned) and info2["merged_points"] == 0
+
+
+def test_cleanup_keeps_a_separate_piece_of_the_cloud():
+    pts, truth, labels, _, _ = _two_halves_with_islands(1)
+    far = shapes.sphere(20, seed=3) * 0.05 + np.array([5.0, 0.0, 0.0])  # a small, separate cluster
+    pts2 = np.vstack([pts, far])
+    labels2 = np.concatenate([truth, np.full(20, 7)])
+    cleaned, info = coherent_parts(labels2, knn_graph(pts2, 8), min_points=30)
+    assert np.array_equal(cleaned, labels2) and info["pieces"] == 3
+
+
+def test_cleanup_is_reported_and_can_be_switched_off(chains):
+    pts, dens, eig = chains[3]
+    on = compute_segmentation(dens, eig, SegmentationParams(regions=3))
+    cl = on.stats["cleanup"]
+    assert cl["enabled"] and cl["min_points"] == int(np.ceil(0.01 * len(pts))) and cl["knn"] == 8
+    assert on.stats["parts"] == sum(r["parts"] for r in on.regions) == 3
+    off = compute_segmentation(dens, eig, SegmentationParams(regions=3, cleanup=False))
+    assert not off.stats["cleanup"]["enabled"] and off.stats["cleanup"]["merged_points"] == 0
+    assert off.stats["parts"] >= on.stats["parts"]
+
+
+# --------------------------------------------------------------------------- surface baseline
+
+
+def test_surface_method_eigenpairs_and_segmentation():
+    pts = shapes.balls_in_a_row(n=2700, count=3, seed=3)
+    dens = compute_density(pts, grid=GRID)
+    eig = compute_eigen(dens, EigenParams(k=8, method="surface"))
+    assert eig.stats["method"] == "surface"
+    vals = eig.eigenvalues
+    assert np.all(np.diff(vals) >= 0) and abs(vals[0]) < 1e-6 * vals[1]
+    assert eig.point_values.shape == (len(pts), 8) and eig.node_values.shape == (eig.omega_index.size, 8)
+    assert np.all(np.isnan(eig.tangential_fraction))
+    # the constant mode is constant; mode 1 separates the two end balls
+    assert np.ptp(eig.point_values[:, 0]) < 1e-6 * np.abs(eig.point_values[:, 0]).max()
+    truth = shapes.ball_of(pts, 3)
+    f1 = eig.point_values[:, 1]
+    assert np.sign(np.median(f1[truth == 0])) == -np.sign(np.median(f1[truth == 2]))
+    res = compute_segmentation(dens, eig, SegmentationParams(regions=3))
+    assert len(res.regions) == 3 and by_ball_accuracy(res.labels, truth) >= 0.9
+
+
+# --------------------------------------------------------------------------- benchmark harness
+
+
+def test_noise_is_deterministic_and_scaled():
+    from volseg.evaluate import noisy_points
+
+    pts = shapes.balls_in_a_row(n=2000, count=2)
+    diag = np.linalg.norm(np.ptp(pts, axis=0))
+    a, b = noisy_points(pts, 0.01, seed=4), noisy_points(pts, 0.01, seed=4)
+    assert np.array_equal(a, b) and not np.array_equal(a, noisy_points(pts, 0.01, seed=5))
+    assert abs(np.std(a - pts) / diag - 0.01) < 0.001
+    assert noisy_points(pts, 0.0) is not None and np.array_equal(noisy_points(pts, 0.0), pts)
+
+
+def _human_reference(model_id: str) -> dict:
+    path = shared_path("psb", "reference_metrics", "summary_by_model.csv")
+    with open(path, newline="") as fh:
+        return {r["kind"]: r for r in csv.DictReader(fh) if r["model_id"] == model_id}
+
+
+def test_label_transfer_reproduces_a_human_segmentation():
+    """Vertex labels taken from a human segmentation, carried back to faces, score almost 0 against it."""
+    from volseg.evaluate import face_segmentation, load_models, score_segmentation
+    from volseg.metrics import MeshMetricsContext
+
+    model = load_models(shared_path("psb"), ["52"])[0]
+    mesh, human = model.mesh, model.human[0]
+    # each vertex takes the label most of its faces carry
+    votes = np.zeros((mesh.n_vertices, int(human.max()) + 1))
+    np.add.at(votes, (mesh.faces.ravel(), np.repeat(human, 3)), 1.0)
+    faces = face_segmentation(mesh, votes.argmax(axis=1))
+    (row,) = score_segmentation(MeshMetricsContext(mesh), faces, [human])
+    assert row["RI_error"] < 0.02 and row["HD"] < 0.02 and row["CD"] < 0.05
+
+
+@pytest.fixture(scope="module")
+def glasses_and_hand(tmp_path_factory):
+    from volseg.evaluate import BenchmarkConfig, run_benchmark
+
+    psb = shared_path("psb")
+    cache = tmp_path_factory.mktemp("cache")
+    result = run_benchmark(psb, BenchmarkConfig(), ids=["52", "200"], cache_dir=cache)
+    return psb, cache, result
+
+
+def test_benchmark_models_end_to_end(glasses_and_hand):
+    psb, cache, result = glasses_and_hand
+    assert [m["model_id"] for m in result["models"]] == ["52", "200"]
+    for rec in result["models"]:
+        assert "error" not in rec, rec
+        ref = _human_reference(rec["model_id"])
+        none, every = ref["none"], ref["every"]
+        auto = rec["auto"]
+        # K chosen by the method: between 2 and max_regions, and the scores far better than the trivial ones
+        assert 2 <= auto["regions"] <= 12 and auto["segments"] >= auto["parts"] >= 2
+        m = auto["metrics"]
+        assert m["RI_error"] < 0.3 and m["RI_error"] < float(none["RI_error"]) and m["RI_error"] < float(every["RI_error"])
+        assert m["HD"] < 0.3 and m["HD"] < float(none["HD"]) and m["HD"] < float(every["HD"])
+        assert m["CD"] is not None and 0 < m["CD"] < float(every["CD"])
+        # by segmentation: one request per distinct human K, scored once per human segmentation
+        by = rec["by-segmentation"]
+        assert sorted({r["K"] for r in by["requests"]}) == sorted(set(rec["human"]))
+        assert [p["K"] for p in by["per_segmentation"]] == rec["human"]
+        assert all(r["regions"] == r["K"] for r in by["requests"] if r["K"] <= 12)
+        assert by["metrics"]["RI_error"] < 0.3 and by["metrics"]["HD"] < 0.3
+    summary = result["summary"]["auto"]["all"]
+    means = np.mean([r["auto"]["metrics"]["RI_error"] for r in result["models"]])
+    assert summary["models"] == 2 and abs(summary["RI_error"] - means) < 1e-12
+    assert set(result["summary"]["auto"]["by_category"]) == {"Glasses", "Hand"}
+    assert result["human"]["models"] == 2
+
+
+def test_benchmark_rerun_uses_the_cache(glasses_and_hand):
+    from volseg.evaluate import BenchmarkConfig, run_benchmark
+
+    psb, cache, first = glasses_and_hand
+    again = run_benchmark(psb, BenchmarkConfig(protocols=("auto",)), ids=["52"], cache_dir=cache)
+    rec = again["models"][0]
+    assert rec["eigen"]["cached"] and rec["eigen"]["key"] == first["models"][0]["eigen"]["key"]
+    assert rec["auto"]["metrics"] == first["models"][0]["auto"]["metrics"]
+    assert rec["seconds"]["stages"] < 5
+
+
+def test_evaluate_command_line(glasses_and_hand, tmp_path, capsys):
+    from volseg.cli import main
+
+    psb, cache, first = glasses_and_hand
+    out = tmp_path / "result.json"
+    code = main(["evaluate", "--psb", str(psb), "--models", "52", "--protocol", "auto",
+                 "--cache-dir", str(cache), "-o", str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "Rand Index" in printed and "Hamming" in printed and "paper, Table 3" in printed
+    doc = json.loads(out.read_text())
+    assert doc["summary"]["auto"]["all"]["RI_error"] == pytest.approx(first["models"][0]["auto"]["metrics"]["RI_error"])
+    assert doc["config"]["method"] == "volumetric" and doc["models"][0]["eigen"]["cached"]
+
+
+def test_surface_method_on_a_benchmark_model(glasses_and_hand):
+    from volseg.evaluate import BenchmarkConfig, evaluate_model, load_models
+
+    psb, cache, _ = glasses_and_hand
+    model = load_models(psb, ["52"])[0]
+    config = BenchmarkConfig(eigen=BenchmarkConfig().eigen.model_copy(update={"method": "surface"}))
+    rec = evaluate_model(model, config)
+    ref = _human_reference("52")
+    assert rec["auto"]["metrics"]["RI_error"] < float(ref["none"]["RI_error"])
+    assert rec["by-segmentation"]["metrics"]["HD"] < float(ref["none"]["HD"])
+
+
+def test_segment_command_any_k_and_auto_report_coherent_parts(tmp_path):
+    import subprocess
+    import sys
+
+    import plyfile
+
+    sample = Path(__file__).resolve().parents[2] / "samples" / "dumbbell.ply"
+    common = ["--spacing-factor", "1.5", "--k", "6"]
+    out = tmp_path / "three.ply"
+    r = subprocess.run([sys.executable, "-m", "volseg.cli", "segment", str(sample), "-o", str(out), "--regions", "3",
+                        *common], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("3 regions") and "3 coherent parts" in r.stdout and "clean-up merged" in r.stdout
+    labels = plyfile.PlyData.read(str(out))["vertex"]["label"]
+    assert np.unique(labels).size == 3
+    r = subprocess.run([sys.executable, "-m", "volseg.cli", "segment", str(sample), "-o", str(out), "--regions", "1",
+                        *common], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2 and "regions must be an integer from 2 to 64 or 'auto'" in r.stderr
