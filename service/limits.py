@@ -116,7 +116,7 @@ def estimate_grid(points: np.ndarray, density: DensityParams, grid: GridParams, 
     """The grid the density stage will build for ``points``, and the nodes of Ω in it (estimated)."""
     from scipy.spatial import cKDTree
 
-    from volseg.density import MARGIN_CELLS, blobbyness, cutoff_radius
+    from volseg.density import blobbyness, cutoff_radius, grid_layout
 
     t0 = time.perf_counter()
     pts = np.ascontiguousarray(points, dtype=np.float64)
@@ -142,17 +142,9 @@ def estimate_grid(points: np.ndarray, density: DensityParams, grid: GridParams, 
         raise ValueError("the points have no spread")
     b = blobbyness(np.array([rbar]), density)
     pad = float(cutoff_radius(np.array([rmax]), b, density.cutoff)[0])
-    lo, hi = unique.min(axis=0) - pad, unique.max(axis=0) + pad
-    extent = hi - lo
-    if grid.spacing is not None:
-        h = float(grid.spacing)
-    elif grid.resolution is not None:
-        h = float(extent.max()) / grid.resolution
-    else:
-        h = grid.spacing_factor * rbar
+    extent = unique.max(axis=0) - unique.min(axis=0) + 2 * pad
+    h, shape_f = grid_layout(extent, rbar, grid)
     with np.errstate(all="ignore"):
-        cells = np.ceil(extent / h) + 2 * MARGIN_CELLS
-        shape_f = cells + 1
         too_big = not np.all(np.isfinite(shape_f)) or not float(np.prod(shape_f)) <= 1e18
     if too_big:
         shape = tuple(int(min(v, 2**62)) if np.isfinite(v) else 2**62 for v in shape_f)

@@ -55,20 +55,39 @@ def cutoff_radius(radii: np.ndarray, b: float, cutoff: float) -> np.ndarray:
     return np.sqrt(radii**2 + math.log(1.0 / cutoff) / b)
 
 
-def make_grid(points: np.ndarray, radii: np.ndarray, b: float, density: DensityParams, params: GridParams) -> Grid:
-    """The grid for ``points`` (see module doc); raises LimitExceeded if too large."""
-    pad = float(cutoff_radius(radii, b, density.cutoff).max())
-    lo = points.min(axis=0) - pad
-    hi = points.max(axis=0) + pad
-    extent = hi - lo
+def grid_layout(extent: np.ndarray, mean_radius: float, params: GridParams) -> tuple[float, np.ndarray]:
+    """Spacing h and shape (as floats, may be huge or inf) of the grid over a padded box.
+
+    ``extent`` is the size of the bounding box of the points plus the Gaussian cut-off
+    radius on every side; the grid adds :data:`MARGIN_CELLS` on each side.  Shared with
+    the service's up-front estimate (``service.limits``), which must not overflow on
+    absurd input, hence floats.
+    """
+    extent = np.asarray(extent, dtype=np.float64)
     if params.spacing is not None:
         h = float(params.spacing)
     elif params.resolution is not None:
         h = float(extent.max()) / params.resolution
     else:
-        h = params.spacing_factor * float(np.mean(radii))
-    cells = np.ceil(extent / h).astype(np.int64) + 2 * MARGIN_CELLS
-    shape = tuple(int(c) + 1 for c in cells)
+        h = params.spacing_factor * float(mean_radius)
+    with np.errstate(all="ignore"):
+        shape = np.ceil(extent / h) + 2 * MARGIN_CELLS + 1
+    return h, shape
+
+
+def make_grid(points: np.ndarray, radii: np.ndarray, b: float, density: DensityParams, params: GridParams) -> Grid:
+    """The grid for ``points`` (see module doc); raises LimitExceeded if too large."""
+    pad = float(cutoff_radius(radii, b, density.cutoff).max())
+    extent = points.max(axis=0) - points.min(axis=0) + 2 * pad
+    h, shape_f = grid_layout(extent, float(np.mean(radii)), params)
+    n_nodes = float(np.prod(shape_f))
+    if not np.isfinite(n_nodes) or n_nodes > params.max_nodes:
+        raise LimitExceeded(
+            f"the grid would have {n_nodes:,.0f} nodes ({shape_f[0]:.0f}x{shape_f[1]:.0f}x{shape_f[2]:.0f}, "
+            f"spacing {h:.4g}); the limit is {params.max_nodes:,} — use a coarser spacing or resolution",
+            where="grid",
+        )
+    shape = tuple(int(v) for v in shape_f)
     n_nodes = int(np.prod(np.asarray(shape, dtype=np.float64)))
     if n_nodes > params.max_nodes:
         raise LimitExceeded(

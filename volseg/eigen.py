@@ -136,10 +136,29 @@ def residuals(stiffness, mass, vals, vecs) -> np.ndarray:
     return num / np.maximum(den, 1e-300)
 
 
+#: Below this many unknowns per block vector scipy's LOBPCG switches to a dense solver that
+#: refuses constraints; we solve such small problems densely ourselves.
+_LOBPCG_MIN_RATIO = 5
+
+
+def _dense_smallest(stiffness, mass, k):
+    """The k smallest pairs of a small problem by dense ``eigh`` (exact; n is a few hundred)."""
+    import scipy.linalg
+
+    return scipy.linalg.eigh(stiffness.toarray(), mass.toarray(), subset_by_index=[0, k - 1])
+
+
 def _lobpcg(stiffness, mass, k, precondition, tol, progress, constraint=None, max_iter=200):
     n = stiffness.shape[0]
     rng = np.random.default_rng(0)
     size = min(n - 1, k + max(4, k // 2))  # a few guard vectors speed convergence
+    if n < _LOBPCG_MIN_RATIO * (size + (0 if constraint is None else constraint.shape[1])):
+        if constraint is None:
+            vals, vecs = _dense_smallest(stiffness, mass, k)
+        else:  # the constraint is the constant, the smallest pair: skip it
+            vals, vecs = _dense_smallest(stiffness, mass, k + 1)
+            vals, vecs = vals[1:], vecs[:, 1:]
+        return vals, vecs, 0
     x = _start_block(n, size, rng)
     op = sla.LinearOperator((n, n), matvec=precondition, matmat=precondition, dtype=np.float64)
     vals, vecs, hist = sla.lobpcg(

@@ -311,9 +311,17 @@ def test_the_service_runs_as_non_root_on_a_read_only_root(tmp_path):
         top = "/root/" + real.split("/")[2]
         expose = f"mount --bind {top} /srv && mount -t tmpfs -o mode=755 tmpfs /root && mkdir {top} && " \
                  f"mount --bind /srv {top} && "
-    inner = expose + " ".join([
+    # a checkout (and its venv) under /tmp, as in a CI clone there, would vanish under the
+    # fresh tmpfs: hold its top directory on /media and bind it back into the new /tmp
+    keep_tmp, restore_tmp = "", ""
+    repo_real = os.path.realpath(REPO)
+    if repo_real.startswith("/tmp/"):
+        top_tmp = "/tmp/" + repo_real.split("/")[2]
+        keep_tmp = f"mount --bind {top_tmp} /media && "
+        restore_tmp = f"mkdir {top_tmp} && mount --bind /media {top_tmp} && "
+    inner = expose + keep_tmp + " ".join([
         "mount --bind", str(store), "/mnt", "&&",
-        "mount -t tmpfs -o size=256m tmpfs /tmp", "&&",
+        "mount -t tmpfs -o size=256m tmpfs /tmp", "&&", restore_tmp,
         "mount -o remount,bind,ro /", "&&",
         "exec setpriv --reuid=10001 --regid=10001 --clear-groups",
         sys.executable, "-m", "volseg.cli", "serve", "--host", "127.0.0.1", "--port", str(port),

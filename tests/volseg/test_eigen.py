@@ -114,6 +114,20 @@ def test_solvers_agree(small_system, solver):
     np.testing.assert_allclose(vals[1:], ref[1:], rtol=1e-5)
 
 
+@pytest.mark.parametrize("solver", ["lobpcg-pardiso", "lobpcg-amg"])
+def test_lobpcg_on_a_tiny_problem_matches_the_dense_solve(solver):
+    # 56 unknowns for 20 pairs: scipy's LOBPCG would switch to a dense solver that refuses the
+    # deflated constant (NotImplementedError); ours solves such problems densely itself
+    dens = compute_density(shapes.fibonacci_sphere(100), grid=GridParams(spacing_factor=1.5))
+    system = assemble(dens.phi, dens.grid, EigenParams())
+    M, C = system.stiffness, system.mass
+    assert M.shape[0] < 5 * 20
+    vals, vecs, _ = solve_eigenpairs(M, C, EigenParams(k=20, solver=solver))
+    dense = scipy.linalg.eigh(M.toarray(), C.toarray(), eigvals_only=True, subset_by_index=[0, 19])
+    np.testing.assert_allclose(vals[1:], dense[1:], rtol=1e-8)
+    np.testing.assert_allclose(vecs.T @ (C @ vecs), np.eye(20), atol=1e-8)
+
+
 # ----------------------------------------------------------------------------- spectra
 
 
@@ -240,3 +254,22 @@ def test_gradient_energies_recombine_to_eigenvalues(small_system):
     np.testing.assert_allclose(tangential[1:] + small_system.normal_weight * normal[1:], vals[1:], rtol=1e-8)
     frac = small_system.tangential_fraction(vecs)
     assert np.isnan(frac[0]) and ((frac[1:] > 0) & (frac[1:] < 1)).all()
+
+
+def test_irregular_sampling_keeps_one_unknown_per_node_of_omega():
+    # a sphere sampled densely on one half and sparsely on the other: the sparse points' radii
+    # are ~4× the dense ones', so φ peaks at ~1e10 there.  A spline of φ itself rang into stray
+    # "Ω" cells far from any node of Ω (21,911 unknowns for 9,767 nodes, a near-singular factor);
+    # the spline of log φ does not.
+    rng = np.random.default_rng(1)
+    pts = shapes.fibonacci_sphere(3000)
+    pts = pts[(pts[:, 2] > 0) | (rng.random(len(pts)) < 0.06)]
+    dens = compute_density(pts)
+    assert dens.phi.max() > 1e9
+    system = assemble(dens.phi, dens.grid, EigenParams())
+    assert system.stiffness.shape[0] == dens.stats["nodes_in_omega"]
+    eig = compute_eigen(dens, EigenParams(k=6))
+    assert abs(eig.eigenvalues[0]) < 1e-8 * eig.eigenvalues[1]
+    # modes 1–3 are three independent functions (the l = 1 group of a connected shell)
+    v = eig.point_values[:, 1:4]
+    assert np.linalg.matrix_rank(v, tol=1e-6 * np.abs(v).max()) == 3
