@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import time
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -50,22 +51,83 @@ def _shift(stiffness: sp.csr_matrix, mass: sp.csr_matrix) -> float:
     return 1e-6 * float(ratio)
 
 
+@lru_cache(maxsize=1)
+def _pardiso_library():
+    """pypardiso's handle on MKL's ``pardiso`` (finding ``mkl_rt`` takes 0.3–0.5 s: once per process)."""
+    import pypardiso
+
+    return pypardiso.PyPardisoSolver(mtype=PardisoSolver._MTYPE)
+
+
 class PardisoSolver:
-    """``K⁻¹ B`` through one MKL PARDISO factor of K (pypardiso; real SPD, upper triangle)."""
+    """``K⁻¹ B`` through one MKL PARDISO factor of K (real SPD, upper triangle).
+
+    MKL's ``pardiso`` is called directly through the library handle that ``pypardiso``
+    opens, with the parameters set explicitly (``iparm[0] = 1``): METIS ordering, no
+    iterative refinement, no weighted matching.  pypardiso's own call leaves all
+    parameters to MKL's defaults and rebuilds the 1-based index arrays on every call;
+    that made a single solve 5× slower on our matrices (0.105 s against 0.020 s at 47k
+    unknowns, ``benchmarks/bench_eigen.py``), and ARPACK makes ~40 of them.
+    """
+
+    #: 1-based iparm entries we set (MKL PARDISO reference, "pardiso iparm parameter").
+    _IPARM = {
+        1: 1,  # use the values below, not MKL's defaults
+        2: 3,  # nested dissection ordering (METIS, OpenMP-parallel: 0.8 s instead of 1.3 s at 47k)
+        8: 0,  # no iterative refinement (K is SPD; the residual is checked afterwards)
+        10: 8,  # pivot perturbation 1e-8 (unused for SPD, set for completeness)
+        13: 0,  # no weighted matching (symmetric positive definite)
+        35: 0,  # 1-based ia/ja
+    }
+    _MTYPE = 2  # real symmetric positive definite
 
     def __init__(self, matrix: sp.csr_matrix):
-        import pypardiso
+        import ctypes
 
-        self._upper = sp.triu(matrix, format="csr")
-        self._upper.sort_indices()
-        self._solver = pypardiso.PyPardisoSolver(mtype=2)
-        self._solver.set_phase(12)
-        self._solver._call_pardiso(self._upper, np.zeros((matrix.shape[0], 1)))
-        self._solver.set_phase(33)
+        upper = sp.triu(matrix, format="csr")
+        upper.sort_indices()
+        self.n = upper.shape[0]
+        self._data = np.ascontiguousarray(upper.data, dtype=np.float64)
+        self._ia = (upper.indptr + 1).astype(np.int32)
+        self._ja = (upper.indices + 1).astype(np.int32)
+        self._lib = _pardiso_library()
+        self._pt = np.zeros(64, dtype=np.int64)
+        self._iparm = np.zeros(64, dtype=np.int32)
+        for k, v in self._IPARM.items():
+            self._iparm[k - 1] = v
+        self._perm = np.zeros(0, dtype=np.int32)
+        self._ctypes = ctypes
+        self._call(12, np.zeros((self.n, 1), order="F"))  # analysis + numerical factorisation
+
+    def _call(self, phase: int, rhs: np.ndarray) -> np.ndarray:
+        ct = self._ctypes
+        i32, f64 = ct.POINTER(ct.c_int32), ct.POINTER(ct.c_double)
+        x = np.zeros_like(rhs, order="F")
+        error = ct.c_int32(0)
+        self._lib._mkl_pardiso(
+            self._pt.ctypes.data_as(ct.POINTER(ct.c_int64)),
+            ct.byref(ct.c_int32(1)), ct.byref(ct.c_int32(1)),  # maxfct, mnum
+            ct.byref(ct.c_int32(self._MTYPE)), ct.byref(ct.c_int32(phase)), ct.byref(ct.c_int32(self.n)),
+            self._data.ctypes.data_as(f64), self._ia.ctypes.data_as(i32), self._ja.ctypes.data_as(i32),
+            self._perm.ctypes.data_as(i32), ct.byref(ct.c_int32(rhs.shape[1])),
+            self._iparm.ctypes.data_as(i32), ct.byref(ct.c_int32(0)),  # msglvl
+            rhs.ctypes.data_as(f64), x.ctypes.data_as(f64), ct.byref(error),
+        )
+        if error.value != 0:
+            raise NumericalError(f"PARDISO error {error.value} (phase {phase}; -4: zero pivot, -2: out of memory)")
+        return x
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         b = np.asfortranarray(rhs, dtype=np.float64)
-        return self._solver._call_pardiso(self._upper, b)
+        one = b.ndim == 1
+        x = self._call(33, b.reshape(self.n, -1, order="F"))
+        return x[:, 0] if one else np.ascontiguousarray(x)
+
+    def __del__(self):  # release MKL's memory for the factor
+        try:
+            self._call(-1, np.zeros((self.n, 1), order="F"))
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
 
 def direct_backends() -> list[str]:

@@ -364,26 +364,51 @@ def _upper_csr(upper_values: np.ndarray, upper_columns: np.ndarray, pattern: np.
     return sp.csr_matrix((upper_values[pattern], upper_columns[pattern].astype(np.int32), indptr), shape=(n, n))
 
 
-def _fold_targets(mass_stencil, lookup: _Lookup, rows: np.ndarray, owner_mask) -> np.ndarray:
+def _fold_targets(mass_stencil: np.ndarray, columns: np.ndarray, rows: np.ndarray, owner_mask) -> np.ndarray:
     """For each of ``rows``, the owner B-spline it overlaps most (largest C entry; −1: none).
 
-    ``mass_stencil`` holds the upper slots only (n_all, 172); the lower ones are read
-    from the neighbour's upper slot (C is symmetric).
+    ``mass_stencil`` and ``columns`` hold the upper slots only (n_all, 172).  An entry
+    C[r, o] sits either in r's upper slots (o at a positive offset) or in o's (o at a
+    negative offset): the first are a dense arg-max over r's row, the second a scatter
+    from the owners' rows, one slot at a time — for a fixed slot the map owner → row is
+    one-to-one, so the scatter has no conflicts.  Ties go to the first candidate in the
+    order of the 343-slot stencil (negative offsets first), as a dense arg-max over the
+    full stencil would.
     """
     if rows.shape[0] == 0:
         return np.empty(0, dtype=np.int64)
-    columns = _stencil_columns(lookup, rows)
-    lower = columns[:, :_CENTRE_SLOT]
-    values = np.empty(columns.shape)
-    values[:, _CENTRE_SLOT:] = mass_stencil[rows]
-    values[:, :_CENTRE_SLOT] = mass_stencil[np.maximum(lower, 0), _CENTRE_SLOT - np.arange(_CENTRE_SLOT)[None, :]]
-    cand = np.where((columns >= 0) & owner_mask[np.maximum(columns, 0)] & (values > 0), values, -np.inf)
-    best = np.argmax(cand, axis=1)
+    n_all = mass_stencil.shape[0]
+    position = np.full(n_all, -1, dtype=np.int64)
+    position[rows] = np.arange(rows.shape[0])
+    best = np.full(rows.shape[0], -np.inf)
+    arg = np.full(rows.shape[0], -1, dtype=np.int64)
+    # owners at negative offsets from the row: from the owners' upper slots, farthest offset first
+    owners = np.flatnonzero(owner_mask)
+    o_cols = columns[owners]
+    o_vals = mass_stencil[owners]
+    for slot in range(_UPPER - 1, 0, -1):
+        col = o_cols[:, slot]
+        pos = np.where(col >= 0, position[np.maximum(col, 0)], -1)
+        sel = np.flatnonzero((pos >= 0) & (o_vals[:, slot] > 0))
+        if sel.shape[0] == 0:
+            continue
+        p, v = pos[sel], o_vals[sel, slot]
+        better = v > best[p]
+        best[p[better]] = v[better]
+        arg[p[better]] = owners[sel[better]]
+    # owners at positive offsets: the rows' own upper slots
+    r_cols = columns[rows]
+    r_vals = mass_stencil[rows]
+    cand = np.where((r_cols >= 0) & owner_mask[np.maximum(r_cols, 0)] & (r_vals > 0), r_vals, -np.inf)
+    slot = np.argmax(cand, axis=1)
     pick = np.arange(rows.shape[0])
-    return np.where(np.isfinite(cand[pick, best]), columns[pick, best], -1)
+    upper_best = cand[pick, slot]
+    take = upper_best > best
+    arg[take] = r_cols[pick[take], slot[take]]
+    return arg
 
 
-def _extension_matrix(all_index, omega_index, mass_stencil, lookup: _Lookup, operator: str):
+def _extension_matrix(all_index, omega_index, mass_stencil, columns, operator: str):
     """Which B-splines are unknowns, and the matrix that expresses all in terms of them.
 
     Returns the extension E (n_all × n) with one 1 per kept row, the unknown of every
@@ -398,14 +423,14 @@ def _extension_matrix(all_index, omega_index, mass_stencil, lookup: _Lookup, ope
     # 'paper': eq. 14 literally, B-splines of nodes in Ω, only the tiny ones folded (they
     # would break the factor); 'volseg': every B-spline touching Ω, the outer ones folded
     fold = np.flatnonzero(inner & tiny) if operator == "paper" else np.flatnonzero(~owner)
-    target[fold] = _fold_targets(mass_stencil, lookup, fold, owner)
+    target[fold] = _fold_targets(mass_stencil, columns, fold, owner)
     if operator != "paper":
         lonely = np.flatnonzero(target < 0)  # touches Ω but no inner neighbour: keep it as an unknown
         if lonely.shape[0]:
             owner[lonely] = True
             target[lonely] = lonely
             again = np.flatnonzero(~owner)
-            target[again] = _fold_targets(mass_stencil, lookup, again, owner)
+            target[again] = _fold_targets(mass_stencil, columns, again, owner)
     unknown_of = np.full(n_all, -1, dtype=np.int64)
     unknown_of[owner] = np.arange(int(owner.sum()))
     rows = np.flatnonzero(target >= 0)
@@ -450,9 +475,9 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     mass_s, stiff_s = _assemble_stencils(quad, lookup, all_index.shape[0], params.quadrature, grid.spacing, eps)
     t2 = time.perf_counter()
     omega_index = np.flatnonzero(phi.ravel() >= 1.0)
-    ext, unknown, fold_stats = _extension_matrix(all_index, omega_index, mass_s, lookup, params.operator)
     columns = _stencil_columns(lookup, upper=True)
     del lookup
+    ext, unknown, fold_stats = _extension_matrix(all_index, omega_index, mass_s, columns, params.operator)
     pattern = (columns >= 0) & (mass_s != 0)
     ext_t = ext.T.tocsr()
     mass = _fold(_upper_csr(mass_s, columns, pattern), ext, ext_t, mass_s[:, 0], unknown)
