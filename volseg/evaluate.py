@@ -305,11 +305,13 @@ class BenchmarkConfig:
 def _eigen_inner_unknowns(dens, params: EigenParams):
     """The volumetric eigen stage on the unknowns of the nodes of Ω only (the benchmark's fallback).
 
-    On some PSB clouds the basis keeps, besides one unknown per node of Ω, "lonely"
-    B-splines of nodes outside Ω that touch Ω at a few Gauss points and have no inner
-    neighbour to be folded into (up to 14,000 on a 1,343-point model); their mass is down
-    to 1e-29 of the median and their stiffness as small, so the shifted operator is
-    singular in floating point and every factorisation fails.  Here the unknowns whose
+    Before :mod:`volseg.fem` took the Gauss-point values from the spline of log φ, the basis
+    kept on some PSB clouds, besides one unknown per node of Ω, "lonely" B-splines of
+    nodes outside Ω that touched spurious islands of Ω (the spline of φ itself ringing
+    around the 1e10 peaks of sparse points; up to 14,000 on a 1,343-point model), with
+    masses down to 1e-29 of the median, and every factorisation failed.  That no longer
+    happens on the 38 models; the fallback stays for clouds where some other cause leaves
+    the factor singular.  Here the unknowns whose
     B-splines include no node of Ω are removed (coefficient 0) and the same eigensolver
     runs on the rest; everything after that is as in
     :func:`volseg.pipeline.compute_eigen`.  Constants are then reproduced only

@@ -361,13 +361,20 @@ def stage_key(*parts: str) -> str:
     return h.hexdigest()
 
 
+#: Revision of each stage's numerics, part of its cache key: bump it when a change of the
+#: code changes a stage's results for the same parameters, so that stores and caches made
+#: by an older version are not served as this version's results.
+#: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
+STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "1"}
+
+
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:
-    return stage_key("grid", cloud_id, density.canonical_json(), grid.canonical_json())
+    return stage_key("grid", STAGE_REVISIONS["grid"], cloud_id, density.canonical_json(), grid.canonical_json())
 
 
 def eigen_key(grid_key_: str, eigen: EigenParams) -> str:
-    return stage_key("eigen", grid_key_, eigen.canonical_json())
+    return stage_key("eigen", STAGE_REVISIONS["eigen"], grid_key_, eigen.canonical_json())
 
 
 def segmentation_key(eigen_key_: str, seg: SegmentationParams) -> str:
-    return stage_key("segmentation", eigen_key_, seg.canonical_json())
+    return stage_key("segmentation", STAGE_REVISIONS["segmentation"], eigen_key_, seg.canonical_json())
