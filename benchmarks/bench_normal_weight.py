@@ -1,6 +1,7 @@
 """Choose ε (``--normal-weight``) by measurement: sphere spectra for several ε and grids.
 
-    python benchmarks/bench_normal_weight.py
+    python benchmarks/bench_normal_weight.py                      # the paper's level measure ‖∇φ‖
+    python benchmarks/bench_normal_weight.py --level-measure log  # ‖∇ log φ‖ (EigenParams.level_measure)
 
 For each (grid, ε): λ(l=1) mean and spread, λ(l=2)/λ(l=1), the smallest tangential energy
 fraction among modes 1–9 (a through-thickness mode has ≲ 0.1) and the first mode whose
@@ -17,13 +18,20 @@ from volseg.pipeline import compute_density, compute_eigen
 
 
 def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--level-measure", choices=["phi", "log"], default="phi")
+    ap.add_argument("--eps", type=float, nargs="+", default=[0.0, 0.01, 0.1, 1.0])
+    a = ap.parse_args()
     pts = shapes.sphere(3000, seed=1)
+    print(f"level measure: {a.level_measure}")
     print("| spacing factor | nodes in Ω | ε | λ(l=1) mean | l=1 spread | λ(l=2)/λ(l=1) | min tangential 1–9 | first through-thickness mode (k=16) |")
     print("|---|---|---|---|---|---|---|---|")
     for factor in (0.85, 0.6):
         dens = compute_density(pts, grid=GridParams(spacing_factor=factor))
-        for eps in (0.0, 0.01, 0.1, 1.0):
-            eig = compute_eigen(dens, EigenParams(k=16, normal_weight=eps))
+        for eps in a.eps:
+            eig = compute_eigen(dens, EigenParams(k=16, normal_weight=eps, level_measure=a.level_measure))
             v, tf = eig.eigenvalues, eig.tangential_fraction
             l1, l2 = v[1:4], v[4:9]
             bad = [j for j in range(1, len(v)) if tf[j] < 0.5]

@@ -267,3 +267,22 @@ def matched_agreement(labels: np.ndarray, truth: np.ndarray) -> float:
         hits = sum(int(np.sum((labels == x) & (truth == y))) for x, y in zip(a, perm, strict=False))
         best = max(best, hits)
     return best / len(labels)
+
+
+def services_for(env: dict):
+    """The API's Services (store, job records, Celery client) for a live worker's environment."""
+    from service.api import Services
+    from service.jobs import JobStore, redis_client
+    from service.settings import Settings
+    from service.store import ArtifactStore
+    from worker.celery_app import make_celery
+
+    s = Settings(redis_url=env["VOLSEG_REDIS_URL"], store=env["VOLSEG_STORE"], key_prefix=env["VOLSEG_KEY_PREFIX"])
+    r = redis_client(s.redis_url)
+    return Services(
+        settings=s,
+        store=ArtifactStore(s.store_path),
+        jobs=JobStore(r, s.key_prefix, s.job_ttl),
+        redis=r,
+        celery=make_celery(s),
+    )

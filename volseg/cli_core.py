@@ -55,7 +55,11 @@ def _add_eigen_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--operator", choices=["volseg", "paper"], default=e.operator,
                    help="'volseg' = constants-reproducing basis + normal term; 'paper' = as printed")
     g.add_argument("--normal-weight", type=float, default=None,
-                   help="ε of the normal-derivative term (default 0.1 for volseg, 0 for paper)")
+                   help="ε of the normal-derivative term (default for volseg 0.3 with --level-measure log, "
+                        "0.1 with phi; 0 for paper)")
+    g.add_argument("--level-measure", choices=["phi", "log"], default=None,
+                   help="weight of the level sets of φ: 'phi' = the paper's ‖∇φ‖, 'log' = ‖∇ log φ‖ (default "
+                        "log for volseg, phi for paper; docs/method.md §3)")
     g.add_argument("--quadrature", type=int, default=e.quadrature, help="Gauss points per axis and cell")
     g.add_argument("--solver", default=e.solver,
                    choices=["auto", "lobpcg-pardiso", "arpack-pardiso", "lobpcg-cholmod", "arpack-cholmod",
@@ -112,7 +116,8 @@ def _density_params(a) -> tuple[DensityParams, GridParams]:
 
 
 def _eigen_params(a) -> EigenParams:
-    return EigenParams(k=a.k, operator=a.operator, normal_weight=a.normal_weight, quadrature=a.quadrature,
+    return EigenParams(k=a.k, operator=a.operator, normal_weight=a.normal_weight,
+                       level_measure=a.level_measure, quadrature=a.quadrature,
                        solver=a.solver, tol=a.tol, method=a.method, surface_neighbors=a.surface_neighbors)
 
 

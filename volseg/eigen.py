@@ -2,8 +2,8 @@
 
 M is symmetric positive semi-definite with the constants in its kernel, C symmetric
 positive definite.  All solvers return C-orthonormal eigenvectors (``FᵀCF = I``,
-``FᵀMF = diag(λ)``, eq. 12), eigenvalues ascending, and check the relative residuals
-``‖M f − λ C f‖ / ‖M f‖+‖λ C f‖``.
+``FᵀMF = diag(λ)``, eq. 12), eigenvalues ascending, and check the backward errors
+``‖M f − λ C f‖ / ((‖M‖ + |λ| ‖C‖) ‖f‖)`` (:func:`residuals`).
 
 Solvers (``EigenParams.solver``), measured in ``benchmarks/bench_eigen.py``:
 
@@ -190,11 +190,21 @@ def _finalise(stiffness, mass, vals, vecs, k):
     return theta, vecs
 
 
+def _norm_inf(matrix: sp.spmatrix) -> float:
+    return float(abs(matrix).sum(axis=1).max())
+
+
 def residuals(stiffness, mass, vals, vecs) -> np.ndarray:
+    """Backward errors ``‖M f − λ C f‖ / ((‖M‖ + |λ| ‖C‖) ‖f‖)`` (∞-norms of the matrices).
+
+    Scaled by the matrices, not by ``‖M f‖ + ‖λ C f‖``: for the (near-)zero eigenvalues of a
+    shape with several parts (one per part) both of those are round-off, and their ratio is
+    meaningless (it came out as 1 on a 14-part PSB model whose pairs were exact).
+    """
     mv = stiffness @ vecs
     cv = (mass @ vecs) * vals
     num = np.linalg.norm(mv - cv, axis=0)
-    den = np.linalg.norm(mv, axis=0) + np.linalg.norm(cv, axis=0)
+    den = (_norm_inf(stiffness) + np.abs(vals) * _norm_inf(mass)) * np.linalg.norm(vecs, axis=0)
     return num / np.maximum(den, 1e-300)
 
 

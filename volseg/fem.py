@@ -4,7 +4,12 @@ Weak form (eq. 9), with ``n = ∇φ/‖∇φ‖``, ``P = I − n nᵀ`` and the 
 keeps through-thickness modes out of the low spectrum (``../shared/docs/algorithm.md``,
 pitfall 4)::
 
-    ∫_Ω ⟨(P + ε n nᵀ) ∇f, ∇h⟩ ‖∇φ‖ dx  =  λ ∫_Ω f h ‖∇φ‖ dx.
+    ∫_Ω ⟨(P + ε n nᵀ) ∇f, ∇h⟩ w dx  =  λ ∫_Ω f h w dx,
+
+with ``w = ‖∇φ‖`` (the paper's, ``EigenParams.level_measure = 'phi'``) or ``w = ‖∇ log φ‖``
+(``'log'``, the default: the level sets of φ weighted alike in log φ instead of in φ, which
+on irregular samples keeps the e^(b r²) peaks of sparse points from carrying all the weight;
+``docs/method.md`` §3 has the measurements).
 
 Discretised with tensor-product cubic B-splines (:mod:`volseg.bspline`) this is
 ``M f = λ C f`` with
@@ -95,7 +100,7 @@ class QuadratureData:
     """φ-derived data at the Gauss points of the active cells (kept for energies)."""
 
     cells: np.ndarray  # (c,) flat index of each active cell's lower corner node
-    weights: np.ndarray  # (c, Q) w_q h³ ‖∇φ‖ χ(φ ≥ 1)
+    weights: np.ndarray  # (c, Q) w_q h³ ‖∇φ‖ χ(φ ≥ 1), or ‖∇ log φ‖ (level_measure)
     normals: np.ndarray  # (c, Q, 3)
 
 
@@ -203,8 +208,12 @@ def _gauss_point_field(coef_phi_flat, cells, offs, values, grads, h):
     return phi_q, grad_q
 
 
-def _active_cells(phi: np.ndarray, grid: Grid, n_gauss: int) -> QuadratureData:
-    """Cells with at least one Gauss point in Ω, with weights and normals there."""
+def _active_cells(phi: np.ndarray, grid: Grid, n_gauss: int, level_measure: str = "phi") -> QuadratureData:
+    """Cells with at least one Gauss point in Ω, with weights and normals there.
+
+    The weights are the Gauss weights times ‖∇φ‖ (``level_measure='phi'``, eq. 9) or ‖∇ log φ‖
+    (``'log'``), zero outside Ω.
+    """
     h = grid.spacing
     weights_q, values, grads = cell_tables(n_gauss)
     # Interpolate ψ = log φ, not φ: φ spans many orders of magnitude on irregular samples
@@ -230,7 +239,10 @@ def _active_cells(phi: np.ndarray, grid: Grid, n_gauss: int) -> QuadratureData:
         inside = psi_q >= 0.0
         keep = inside.any(axis=1)
         norm = np.linalg.norm(grad_q[keep], axis=2)  # ‖∇ψ‖; ‖∇φ‖ = e^ψ ‖∇ψ‖
-        w = weights_q[None, :] * h**3 * np.exp(np.where(inside[keep], psi_q[keep], 0.0)) * norm * inside[keep]
+        if level_measure == "log":  # ‖∇ψ‖: the level sets alike in log φ
+            w = weights_q[None, :] * h**3 * norm * inside[keep]
+        else:  # ‖∇φ‖ = e^ψ ‖∇ψ‖, the paper's measure
+            w = weights_q[None, :] * h**3 * np.exp(np.where(inside[keep], psi_q[keep], 0.0)) * norm * inside[keep]
         with np.errstate(invalid="ignore", divide="ignore"):
             n = np.where(norm[:, :, None] > 0, grad_q[keep] / norm[:, :, None], 0.0)
         cells.append(cc[keep])
@@ -467,7 +479,7 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     """
     t0 = time.perf_counter()
     eps = params.effective_normal_weight
-    quad = _active_cells(phi, grid, params.quadrature)
+    quad = _active_cells(phi, grid, params.quadrature, params.effective_level_measure)
     offs = _flat_offsets(local_offsets(), grid.shape)
     all_index = np.unique((quad.cells[:, None] + offs[None, :]).ravel())
     t1 = time.perf_counter()

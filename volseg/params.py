@@ -111,6 +111,13 @@ class GridParams(_Model):
         return self
 
 
+#: Level measure of the 'volseg' operator (EigenParams.level_measure), chosen on the PSB models
+#: (docs/method.md §3, docs/evaluation.md).
+LEVEL_MEASURE_DEFAULT = "log"
+#: ε of the 'volseg' operator by level measure (EigenParams.normal_weight).
+NORMAL_WEIGHT_DEFAULT = {"phi": 0.1, "log": 0.3}
+
+
 class EigenParams(_Model):
     """Basis, operator and eigensolver (paper §3.2, eqs. 9–14)."""
 
@@ -127,7 +134,14 @@ class EigenParams(_Model):
         ge=0,
         le=10,
         description="ε of the stiffness term ε∫(n·∇f)(n·∇h)‖∇φ‖ that lifts through-thickness modes; "
-        "default 0.1 for 'volseg' and 0 for 'paper'.",
+        "default for 'volseg' 0.3 with level_measure 'log' (0.1 with 'phi'), 0 for 'paper'.",
+    )
+    level_measure: Literal["phi", "log"] | None = Field(
+        None,
+        description="How the level sets of φ in Ω are weighted: 'phi' = the paper's ‖∇φ‖ dx (every "
+        "level φ = c, c ≥ 1, counts alike — on irregular samples the levels near the e^(b r²) peaks of "
+        "sparse points dominate); 'log' = ‖∇ log φ‖ dx (levels alike in log φ).  Same Ω, same level "
+        "sets, same tangential operator.  Default: LEVEL_MEASURE_DEFAULT for 'volseg', 'phi' for 'paper'.",
     )
     quadrature: int = Field(3, ge=2, le=5, description="Gauss points per axis and cell.")
     solver: Literal[
@@ -154,10 +168,20 @@ class EigenParams(_Model):
     )
 
     @property
+    def effective_level_measure(self) -> str:
+        if self.level_measure is not None:
+            return self.level_measure
+        return LEVEL_MEASURE_DEFAULT if self.operator == "volseg" else "phi"
+
+    @property
     def effective_normal_weight(self) -> float:
         if self.normal_weight is not None:
             return self.normal_weight
-        return 0.1 if self.operator == "volseg" else 0.0
+        if self.operator != "volseg":
+            return 0.0
+        # chosen by benchmarks/bench_normal_weight.py: the smallest ε that keeps through-thickness
+        # modes out of the first 15 at two grids, with a margin (0.1 suffices for 'phi', 0.2 for 'log')
+        return NORMAL_WEIGHT_DEFAULT[self.effective_level_measure]
 
 
 Modes = list[Annotated[int, Field(ge=1, le=63)]]

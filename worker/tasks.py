@@ -271,21 +271,18 @@ def run_stage(task: StageTask, job_id: str, key: str, compute) -> None:
         return
     durable(lambda: jobs.stage(job_id, stage, status="running", cached=False, message="starting", worker=_node()))
     lock = StageLock(res.redis, kind, key, beat=lambda: jobs.heartbeat(job_id))
+
+    def _done_by_another():
+        durable(lambda: jobs.stage_done(job_id, stage, cached=True, seconds=time.perf_counter() - t0,
+                                        message="computed by another job at the same time"))
+
     waiting = False
     deadline = time.monotonic() + S.time_limit(stage) + S.lock_timeout
     last_beat = 0.0
     try:
         while not lock.acquire(wait=S.lock_poll_interval):
             if store.exists(kind, key):
-                durable(
-                    lambda: jobs.stage_done(
-                        job_id,
-                        stage,
-                        cached=True,
-                        seconds=time.perf_counter() - t0,
-                        message="computed by another job at the same time",
-                    )
-                )
+                _done_by_another()
                 return
             if not waiting:
                 waiting = True
@@ -298,15 +295,7 @@ def run_stage(task: StageTask, job_id: str, key: str, compute) -> None:
             if time.monotonic() > deadline:
                 raise StageWaitTimeout(f"waited longer than {S.time_limit(stage):g} s for another job's {stage}")
         if store.exists(kind, key):  # finished between our check and the lock
-            durable(
-                lambda: jobs.stage_done(
-                    job_id,
-                    stage,
-                    cached=True,
-                    seconds=time.perf_counter() - t0,
-                    message="computed by another job at the same time",
-                )
-            )
+            _done_by_another()
             return
         jobs.stage(job_id, stage, status="running", message="computing")
         jobs.heartbeat(job_id)

@@ -273,3 +273,49 @@ def test_irregular_sampling_keeps_one_unknown_per_node_of_omega():
     # modes 1–3 are three independent functions (the l = 1 group of a connected shell)
     v = eig.point_values[:, 1:4]
     assert np.linalg.matrix_rank(v, tol=1e-6 * np.abs(v).max()) == 3
+
+
+@pytest.mark.parametrize("measure", ["phi", "log"])
+def test_mass_of_one_is_the_weighted_volume_of_a_ball(measure):
+    # one Gaussian φ = exp(−b(|x|² − r²)): Ω is the ball of radius r, ‖∇ log φ‖ = 2b|x| and
+    # ‖∇φ‖ = 2b|x| φ; the basis sums to one on Ω, so 1ᵀC1 = ∫_Ω weight dx, known in closed form
+    # ('log': 2πb r⁴) or by 1-D quadrature ('phi')
+    from scipy.integrate import quad as integrate
+
+    from volseg.grid import Grid
+
+    b, r, h = 1.55, 1.0, 0.1
+    n = 41
+    origin = -h * (n - 1) / 2
+    grid = Grid((origin,) * 3, h, (n, n, n))
+    x = origin + h * np.arange(n)
+    d2 = x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2
+    phi = np.exp(-b * (d2 - r * r))
+    system = assemble(phi, grid, EigenParams(level_measure=measure))
+    one = np.ones(system.mass.shape[0])
+    if measure == "log":
+        expected = 2 * np.pi * b * r**4
+    else:
+        expected = integrate(lambda s: 2 * b * s * np.exp(b * (r * r - s * s)) * 4 * np.pi * s * s, 0, r)[0]
+    assert one @ (system.mass @ one) == pytest.approx(expected, rel=0.01)
+    other = "phi" if measure == "log" else "log"
+    assert EigenParams(level_measure=other).effective_level_measure == other
+
+
+def test_a_cloud_of_two_parts_has_two_zero_modes_and_passes_the_residual_check():
+    # two spheres far apart: Ω has two parts, so λ0 = λ1 = 0 (a constant on each part).  The
+    # residual ‖Mf − λCf‖ / (‖Mf‖ + ‖λCf‖) is 0/0 for such pairs and failed the job; the
+    # backward error scaled by ‖M‖ and ‖C‖ is round-off
+    s = shapes.fibonacci_sphere(1500)
+    pts = np.concatenate([s, s * 0.8 + [6.0, 0.0, 0.0]])
+    dens = compute_density(pts)
+    eig = compute_eigen(dens, EigenParams(k=6))
+    v = eig.eigenvalues
+    assert abs(v[0]) < 1e-8 * v[2] and abs(v[1]) < 1e-8 * v[2]
+    assert eig.stats["max_residual"] < 1e-8
+    # each zero mode is constant on each part: the two modes span the parts' indicators
+    first = np.arange(len(pts)) < len(s)
+    z = eig.point_values[:, :2]
+    ind = np.column_stack([first, ~first]).astype(float)
+    coef, *_ = np.linalg.lstsq(ind, z, rcond=None)
+    assert np.abs(ind @ coef - z).max() < 1e-6 * np.abs(z).max()

@@ -48,19 +48,4 @@ def worker(tmp_path_factory, broker_url):
 @pytest.fixture(scope="session")
 def services(worker):
     """The API's Services (store, job records, Celery client) for the worker's Redis and store."""
-    from service.api import Services
-    from service.jobs import JobStore, redis_client
-    from service.settings import Settings
-    from service.store import ArtifactStore
-    from worker.celery_app import make_celery
-
-    env = worker.env
-    s = Settings(redis_url=env["VOLSEG_REDIS_URL"], store=env["VOLSEG_STORE"], key_prefix=env["VOLSEG_KEY_PREFIX"])
-    r = redis_client(s.redis_url)
-    return Services(
-        settings=s,
-        store=ArtifactStore(s.store_path),
-        jobs=JobStore(r, s.key_prefix, s.job_ttl),
-        redis=r,
-        celery=make_celery(s),
-    )
+    return live.services_for(worker.env)

@@ -39,11 +39,10 @@ import pytest
 import volseg_test_live as live  # noqa: E402  (loaded by tests/worker/conftest.py)
 from service.api import Services, enqueue, ingest_cloud
 from service.gc import queued_task_ids
-from service.jobs import JobStore, redis_client
+from service.jobs import redis_client
 from service.settings import Settings
 from service.store import ArtifactNotFound, ArtifactStore
 from volseg.params import Spec
-from worker.celery_app import make_celery
 
 #: Short limits: a dead worker's message comes back within ~35 s, its lock frees within 3 s.
 FAST = {
@@ -62,16 +61,7 @@ FAST = {
 SLOW_SPEC = {"grid": {"spacing_factor": 0.85}, "eigen": {"k": 6}, "segmentation": {"modes": [1]}}
 
 
-def _services(env: dict) -> Services:
-    s = Settings(redis_url=env["VOLSEG_REDIS_URL"], store=env["VOLSEG_STORE"], key_prefix=env["VOLSEG_KEY_PREFIX"])
-    r = redis_client(s.redis_url)
-    return Services(
-        settings=s,
-        store=ArtifactStore(s.store_path),
-        jobs=JobStore(r, s.key_prefix, s.job_ttl),
-        redis=r,
-        celery=make_celery(s),
-    )
+_services = live.services_for
 
 
 def _wait(svc: Services, job_id: str, until, timeout: float, what: str):
