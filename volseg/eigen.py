@@ -53,7 +53,20 @@ def _shift(stiffness: sp.csr_matrix, mass: sp.csr_matrix) -> float:
 
 @lru_cache(maxsize=1)
 def _pardiso_library():
-    """pypardiso's handle on MKL's ``pardiso`` (finding ``mkl_rt`` takes 0.3–0.5 s: once per process)."""
+    """pypardiso's handle on MKL's ``pardiso``, made once per process.
+
+    pypardiso looks for ``mkl_rt`` with ``ctypes.util.find_library`` and, failing that (as in
+    a venv), with a recursive glob over ``sys.prefix`` (0.3–0.5 s); the ``mkl`` wheel puts it in
+    ``sys.prefix/lib``, so we look there first and hand it over in ``PYPARDISO_MKL_RT``.
+    """
+    import glob
+    import os
+    import sys
+
+    if "PYPARDISO_MKL_RT" not in os.environ:
+        found = sorted(glob.glob(os.path.join(sys.prefix, "lib", "libmkl_rt.so*")), key=len)
+        if found:
+            os.environ["PYPARDISO_MKL_RT"] = found[0]
     import pypardiso
 
     return pypardiso.PyPardisoSolver(mtype=PardisoSolver._MTYPE)

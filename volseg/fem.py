@@ -68,6 +68,7 @@ from .params import EigenParams
 log = logging.getLogger(__name__)
 
 _CHUNK_CELLS = 2048
+_FOLD_CHUNK = 8192
 #: B-splines of the 'paper' and 'full' bases whose mass-matrix diagonal is below
 #: this fraction of the median are folded into a neighbour (pitfall 3).
 TINY_MASS = 1e-8
@@ -396,27 +397,30 @@ def _fold_targets(mass_stencil: np.ndarray, columns: np.ndarray, rows: np.ndarra
     arg = np.full(rows.shape[0], -1, dtype=np.int64)
     # owners at negative offsets from the row: from the owners' upper slots, farthest offset first
     owners = np.flatnonzero(owner_mask)
-    o_cols = columns[owners]
-    o_vals = mass_stencil[owners]
+    # slot-major copies: each slot's column is contiguous (a strided column costs 2× here)
+    o_cols = np.ascontiguousarray(columns[owners].T)
+    o_vals = np.ascontiguousarray(mass_stencil[owners].T)
     for slot in range(_UPPER - 1, 0, -1):
-        col = o_cols[:, slot]
+        col = o_cols[slot]
         pos = np.where(col >= 0, position[np.maximum(col, 0)], -1)
-        sel = np.flatnonzero((pos >= 0) & (o_vals[:, slot] > 0))
+        sel = np.flatnonzero((pos >= 0) & (o_vals[slot] > 0))
         if sel.shape[0] == 0:
             continue
-        p, v = pos[sel], o_vals[sel, slot]
+        p, v = pos[sel], o_vals[slot, sel]
         better = v > best[p]
         best[p[better]] = v[better]
         arg[p[better]] = owners[sel[better]]
     # owners at positive offsets: the rows' own upper slots
-    r_cols = columns[rows]
-    r_vals = mass_stencil[rows]
-    cand = np.where((r_cols >= 0) & owner_mask[np.maximum(r_cols, 0)] & (r_vals > 0), r_vals, -np.inf)
-    slot = np.argmax(cand, axis=1)
-    pick = np.arange(rows.shape[0])
-    upper_best = cand[pick, slot]
-    take = upper_best > best
-    arg[take] = r_cols[pick[take], slot[take]]
+    # (in chunks: small temporaries that stay in cache instead of a dozen arrays of rows × 172)
+    for start in range(0, rows.shape[0], _FOLD_CHUNK):
+        sl = slice(start, start + _FOLD_CHUNK)
+        r_cols = columns[rows[sl]]
+        r_vals = mass_stencil[rows[sl]]
+        cand = np.where((r_cols >= 0) & owner_mask[np.maximum(r_cols, 0)] & (r_vals > 0), r_vals, -np.inf)
+        slot = np.argmax(cand, axis=1)
+        pick = np.arange(r_cols.shape[0])
+        take = cand[pick, slot] > best[sl]
+        arg[sl][take] = r_cols[pick[take], slot[take]]
     return arg
 
 
