@@ -4,24 +4,9 @@ code the API uses (``service.api.enqueue``), without HTTP."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-
-def _load_live():
-    name = "volseg_test_live"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "live.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-live = _load_live()
+import volseg_test_live as live  # noqa: E402  (loaded by tests/conftest.py)
 
 
 @pytest.fixture(scope="session")
