@@ -27,6 +27,7 @@ Solvers (``EigenParams.solver``), measured in ``benchmarks/bench_eigen.py``:
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import time
 from functools import lru_cache
@@ -95,8 +96,6 @@ class PardisoSolver:
     _MTYPE = 2  # real symmetric positive definite
 
     def __init__(self, matrix: sp.csr_matrix):
-        import ctypes
-
         upper = sp.triu(matrix, format="csr")
         upper.sort_indices()
         self.n = upper.shape[0]
@@ -109,11 +108,10 @@ class PardisoSolver:
         for k, v in self._IPARM.items():
             self._iparm[k - 1] = v
         self._perm = np.zeros(0, dtype=np.int32)
-        self._ctypes = ctypes
         self._call(12, np.zeros((self.n, 1), order="F"))  # analysis + numerical factorisation
 
     def _call(self, phase: int, rhs: np.ndarray) -> np.ndarray:
-        ct = self._ctypes
+        ct = ctypes
         i32, f64 = ct.POINTER(ct.c_int32), ct.POINTER(ct.c_double)
         x = np.zeros_like(rhs, order="F")
         error = ct.c_int32(0)

@@ -358,16 +358,11 @@ def _assemble_stencils(quad: QuadratureData, lookup: _Lookup, n_all: int, n_gaus
     return [s.reshape(n_all, _UPPER) for s in stencils]
 
 
-def _stencil_columns(lookup: _Lookup, rows: np.ndarray | None = None, upper: bool = False) -> np.ndarray:
-    """Index into ``all_index`` of each stencil neighbour of ``rows`` (all if None), −1 if absent.
-
-    ``upper``: only the 172 slots from the centre on, (n, 172); else all 343.
-    """
-    d = lookup.offsets(_stencil_offsets())
-    if upper:
-        d = d[_CENTRE_SLOT:]
-    base = lookup.all_padded if rows is None else lookup.all_padded[rows]
-    return lookup.table[base[:, None] + d[None, :]]
+def _stencil_columns(lookup: _Lookup) -> np.ndarray:
+    """(n_all, 172): index into ``all_index`` of each B-spline's neighbour at the upper stencil
+    offsets (the centre on), −1 if absent."""
+    d = lookup.offsets(_stencil_offsets())[_CENTRE_SLOT:]
+    return lookup.table[lookup.all_padded[:, None] + d[None, :]]
 
 
 def _upper_csr(upper_values: np.ndarray, upper_columns: np.ndarray, pattern: np.ndarray) -> sp.csr_matrix:
@@ -491,7 +486,7 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     mass_s, stiff_s = _assemble_stencils(quad, lookup, all_index.shape[0], params.quadrature, grid.spacing, eps)
     t2 = time.perf_counter()
     omega_index = np.flatnonzero(phi.ravel() >= 1.0)
-    columns = _stencil_columns(lookup, upper=True)
+    columns = _stencil_columns(lookup)
     del lookup
     ext, unknown, fold_stats = _extension_matrix(all_index, omega_index, mass_s, columns, params.operator)
     pattern = (columns >= 0) & (mass_s != 0)
