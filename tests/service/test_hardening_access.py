@@ -311,14 +311,21 @@ def test_the_service_runs_as_non_root_on_a_read_only_root(tmp_path):
         top = "/root/" + real.split("/")[2]
         expose = f"mount --bind {top} /srv && mount -t tmpfs -o mode=755 tmpfs /root && mkdir {top} && " \
                  f"mount --bind /srv {top} && "
-    # a checkout (and its venv) under /tmp, as in a CI clone there, would vanish under the
-    # fresh tmpfs: hold its top directory on /media and bind it back into the new /tmp
+    # a checkout (and its venv) under /tmp, as in a clone made with `mktemp -d`, would vanish
+    # under the fresh tmpfs: hold its top directory on /media and bind the checkout's entries
+    # back into the new /tmp one by one — into directories of mode 755, since mktemp's own
+    # directory is 700 and uid 10001 could not enter it
     keep_tmp, restore_tmp = "", ""
     repo_real = os.path.realpath(REPO)
     if repo_real.startswith("/tmp/"):
         top_tmp = "/tmp/" + repo_real.split("/")[2]
+        held = "/media/" + os.path.relpath(repo_real, top_tmp)
         keep_tmp = f"mount --bind {top_tmp} /media && "
-        restore_tmp = f"mkdir {top_tmp} && mount --bind /media {top_tmp} && "
+        restore_tmp = (
+            f"mkdir -p -m 755 {repo_real} && for e in {held}/* {held}/.[!.]*; do [ -e \"$e\" ] || continue; "
+            f"t={repo_real}/$(basename \"$e\"); if [ -d \"$e\" ]; then mkdir \"$t\"; else touch \"$t\"; fi; "
+            "mount --bind \"$e\" \"$t\" || exit 1; done && "
+        )
     inner = expose + keep_tmp + " ".join([
         "mount --bind", str(store), "/mnt", "&&",
         "mount -t tmpfs -o size=256m tmpfs /tmp", "&&", restore_tmp,
