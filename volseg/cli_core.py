@@ -73,17 +73,21 @@ def _add_eigen_options(p: argparse.ArgumentParser) -> None:
                    help="neighbours per point of the surface baseline's Laplacian")
 
 
-def _add_segment_options(p: argparse.ArgumentParser) -> None:
+def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> None:
+    """The segmentation options (``volseg segment``; ``volseg evaluate`` without ``--regions``, which its protocols set)."""
     g = p.add_argument_group("segmentation (paper §4)")
     s = SegmentationParams()
-    g.add_argument("--regions", type=_regions_arg, default=s.regions,
-                   help="number of regions: an integer ≥ 2 (2 and 4 run the paper's Algorithms 1 and 2, others "
-                        "recursive two-region splits) or 'auto'")
+    if regions:
+        g.add_argument("--regions", type=_regions_arg, default=s.regions,
+                       help="number of regions: an integer ≥ 2 (2 and 4 run the paper's Algorithms 1 and 2, "
+                            "others recursive two-region splits) or 'auto'")
     g.add_argument("--modes", default="auto",
                    help="comma-separated modes, 1-based over non-constant eigenfunctions, or 'auto' (1 for two "
                         "regions, 1,2 for four, the first max(K-1, 2) for recursive splits)")
     g.add_argument("--algorithm", choices=["paper", "recursive"], default=s.algorithm,
                    help="'paper': Algorithms 1/2 for 2 and 4 regions; 'recursive': recursive splits for every K")
+    g.add_argument("--mode-weighting", choices=["eigenvalue", "none"], default=s.mode_weighting,
+                   help="weights of the modes in recursive splits: √(λ_first/λ_j) or none")
     g.add_argument("--max-regions", type=int, default=s.max_regions, help="with --regions auto: at most this many")
     g.add_argument("--split-threshold", type=float, default=s.split_threshold,
                    help="with --regions auto: split while the energy drops by at least this fraction")
@@ -121,9 +125,11 @@ def _eigen_params(a) -> EigenParams:
                        solver=a.solver, tol=a.tol, method=a.method, surface_neighbors=a.surface_neighbors)
 
 
-def _segment_params(a) -> SegmentationParams:
+def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
+    """SegmentationParams from the options of :func:`add_segment_options` (``regions`` instead of ``a.regions``)."""
     modes = "auto" if not a.modes or a.modes == "auto" else [int(m) for m in a.modes.split(",")]
-    return SegmentationParams(regions=a.regions, modes=modes, algorithm=a.algorithm, max_regions=a.max_regions,
+    return SegmentationParams(regions=a.regions if regions is None else regions, modes=modes,
+                              algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
@@ -239,7 +245,7 @@ def cmd_segment(a) -> int:
 
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
-        seg_params = _segment_params(a)
+        seg_params = segment_params(a)
         if a.eigen_dir:
             state = Path(a.eigen_dir) / _STATE
             t0 = time.perf_counter()
@@ -309,5 +315,5 @@ def register(sub) -> None:
     p.add_argument("--progress", action="store_true", help="progress lines even when stderr is not a terminal")
     _add_density_grid_options(p)
     _add_eigen_options(p)
-    _add_segment_options(p)
+    add_segment_options(p)
     p.set_defaults(func=cmd_segment)

@@ -51,6 +51,7 @@ import numpy as np
 from .errors import NumericalError, VolsegError
 from .mesh import TriMesh, read_off_mesh, read_seg, split_into_connected_parts, vertex_labels_to_faces
 from .metrics import METRIC_NAMES, MeshMetricsContext, evaluate_pair
+from .cli_core import add_segment_options, segment_params
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams, eigen_key, grid_key, stage_key
 
 log = logging.getLogger(__name__)
@@ -822,21 +823,11 @@ def cmd_evaluate(a) -> int:
     if not (psb / "models.csv").exists():
         print(f"volseg evaluate: error: no models.csv in {psb} (give --psb)", file=sys.stderr)
         return 2
-    seg_updates = {
-        "mode_weighting": a.mode_weighting,
-        "cleanup": not a.no_cleanup,
-        "cleanup_fraction": a.cleanup_fraction,
-        "max_regions": a.max_regions,
-        "split_threshold": a.split_threshold,
-        "algorithm": a.algorithm,
-    }
-    if a.modes:
-        seg_updates["modes"] = [int(m) for m in a.modes.split(",")]
     try:
         config = BenchmarkConfig(
             grid=GridParams(spacing_factor=a.spacing_factor),
             eigen=EigenParams(k=a.k, method=a.method, solver=a.solver or _benchmark_solver()),
-            segmentation=SegmentationParams(regions="auto", **seg_updates),
+            segmentation=segment_params(a, regions="auto"),
             protocols=tuple(a.protocol) if a.protocol else PROTOCOLS,
             noise=a.noise / 100.0,
             seed=a.seed,
@@ -886,7 +877,6 @@ def cmd_evaluate(a) -> int:
 def register(sub) -> None:
     """Add ``volseg evaluate`` to the command line."""
     fmt = argparse.ArgumentDefaultsHelpFormatter
-    s = SegmentationParams()
     p = sub.add_parser(
         "evaluate",
         help="score the segmentation on the Princeton Segmentation Benchmark",
@@ -908,17 +898,6 @@ def register(sub) -> None:
                    help="grid spacing = this × mean point radius (other grids are tried if the eigen stage fails)")
     p.add_argument("--k", type=int, default=BENCHMARK_K, help="eigenpairs, λ0 included")
     p.add_argument("--solver", default=None, help="eigensolver (default arpack-pardiso where available, else auto)")
-    p.add_argument("--modes", default=None, help="comma-separated modes instead of the automatic choice")
-    p.add_argument("--algorithm", choices=["paper", "recursive"], default=s.algorithm,
-                   help="K = 2 and 4 by the paper's Algorithms 1/2, or every K by recursive splits")
-    p.add_argument("--mode-weighting", choices=["eigenvalue", "none"], default=s.mode_weighting,
-                   help="weights of the modes in recursive splits")
-    p.add_argument("--max-regions", type=int, default=s.max_regions, help="largest K of the automatic choice")
-    p.add_argument("--split-threshold", type=float, default=s.split_threshold,
-                   help="automatic K: split while the energy drops by at least this fraction")
-    p.add_argument("--cleanup-fraction", type=float, default=s.cleanup_fraction,
-                   help="coherent parts: merge pieces smaller than this fraction of the points")
-    p.add_argument("--no-cleanup", action="store_true", help="switch the coherent-parts clean-up off")
     p.add_argument("--cache-dir", default=str(default_cache_dir()), help="where density and eigen results are kept")
     p.add_argument("--no-cache", action="store_true", help="compute everything afresh and keep nothing")
     p.add_argument("--jobs", type=int, default=1, help="models evaluated in parallel (processes)")
@@ -930,4 +909,5 @@ def register(sub) -> None:
     p.add_argument("--table", nargs="+", default=None, metavar="RESULT.json",
                    help="print the table of earlier results (-o files) side by side instead of running")
     p.add_argument("--no-categories", action="store_true", help="with --table: no per-category table")
+    add_segment_options(p, regions=False)
     p.set_defaults(func=cmd_evaluate)

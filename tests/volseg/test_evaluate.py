@@ -291,6 +291,30 @@ def test_evaluate_command_line(glasses_and_hand, tmp_path, capsys):
     assert doc["config"]["method"] == "volumetric" and doc["models"][0]["eigen"]["cached"]
 
 
+def test_evaluate_takes_the_segment_commands_options(glasses_and_hand, tmp_path):
+    """`volseg evaluate` and `volseg segment` share their segmentation options: the run records what was asked."""
+    import argparse
+
+    from volseg import cli_core
+    from volseg.cli import main
+
+    psb, cache, _ = glasses_and_hand
+    options = ["--modes", "1,2,3", "--mode-weighting", "none", "--split-threshold", "0.2", "--mu", "5",
+               "--max-iter", "40", "--cleanup-fraction", "0.02", "--init", "kmeans"]
+    out = tmp_path / "result.json"
+    assert main(["evaluate", "--psb", str(psb), "--models", "52", "--protocol", "auto", "--cache-dir", str(cache),
+                 "-o", str(out), *options]) == 0
+    recorded = SegmentationParams(**json.loads(out.read_text())["config"]["segmentation"])
+    parser = argparse.ArgumentParser()
+    cli_core.add_segment_options(parser)
+    expected = cli_core.segment_params(parser.parse_args(["--regions", "auto", *options]))
+    assert recorded == expected
+    assert recorded.modes == [1, 2, 3] and recorded.mode_weighting == "none" and recorded.mu == 5.0
+    assert recorded != SegmentationParams(regions="auto")
+    doc = json.loads(out.read_text())
+    assert doc["models"][0]["auto"]["modes"] == [1, 2, 3]
+
+
 def test_surface_method_on_a_benchmark_model(glasses_and_hand):
     from volseg.evaluate import BenchmarkConfig, evaluate_model, load_models
 
