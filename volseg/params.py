@@ -263,6 +263,23 @@ class SegmentationParams(_Model):
         description="Size below which a connected piece of a label is merged (fraction of the points).",
     )
     cleanup_knn: int = Field(8, ge=2, le=64, description="k of the k-nearest-neighbour graph of the clean-up.")
+    refine: bool = Field(
+        True,
+        description="Boundaries on creases: after the clean-up, every boundary between two regions moves to "
+        "the minimum cut of the points' k-nearest-neighbour graph within refine_hops edges of it, with "
+        "capacities that are small across concave creases (normals oriented by the inside of Ω's closed "
+        "shell; skipped when the shell encloses nothing).  See docs/method.md §8.",
+    )
+    refine_hops: int = Field(
+        6, ge=1, le=50, description="Width of the band a boundary may move in, in k-nearest-neighbour edges."
+    )
+    refine_convex_weight: float = Field(
+        0.2,
+        ge=0,
+        le=1,
+        description="η of a convex crease in the angular distance η(1 − n_i·n_j) of the refinement (1 for a "
+        "concave one): lower makes cuts along convex creases dearer relative to concave ones.",
+    )
     mu: float = Field(
         10.0,
         gt=0,
@@ -389,7 +406,7 @@ def stage_key(*parts: str) -> str:
 #: code changes a stage's results for the same parameters, so that stores and caches made
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
-STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "1"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "2"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

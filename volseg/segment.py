@@ -1232,6 +1232,185 @@ def coherent_parts(
     return lab, info
 
 
+# --------------------------------------------------------------------------- boundaries on creases
+
+
+def solid_of_shell(mask: np.ndarray) -> np.ndarray | None:
+    """The solid a closed shell Ω bounds: what the outside cannot reach, plus the inner half of the shell.
+
+    Parameters
+    ----------
+    mask : (nx, ny, nz) bool
+        Ω on the grid (a shell of a few spacings around the points).
+
+    Returns
+    -------
+    (nx, ny, nz) bool or None
+        Nodes not reachable from the grid's border without crossing Ω (a flood fill of the
+        complement, 6-neighbourhood), together with the nodes of Ω nearer to them than to
+        the outside; None when Ω encloses nothing (an open or leaky shell).
+    """
+    from scipy import ndimage
+
+    comp, _ = ndimage.label(~mask)
+    sides = [comp[0], comp[-1], comp[:, 0], comp[:, -1], comp[:, :, 0], comp[:, :, -1]]
+    border = np.unique(np.concatenate([side.ravel() for side in sides]))
+    outside = np.isin(comp, border[border > 0])
+    inside = ~mask & ~outside
+    if not inside.any():
+        return None
+    nearer_inside = ndimage.distance_transform_edt(~inside) < ndimage.distance_transform_edt(~outside)
+    return inside | (mask & nearer_inside)
+
+
+def outward_normals(points: np.ndarray, grid, solid: np.ndarray, k: int = 12) -> np.ndarray:
+    """Unit normals of the points (PCA of the k nearest neighbours), turned away from ``solid``.
+
+    The side is read from the gradient of the solid's indicator smoothed by a Gaussian of
+    one grid spacing, by central differences at the points (half a spacing each way).
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    kk = min(k + 1, pts.shape[0])
+    _, nb = cKDTree(pts).query(pts, k=kk)
+    nb = nb.reshape(pts.shape[0], kk)
+    centred = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+    normals = vecs[:, :, 0]
+    smooth = ndimage.gaussian_filter(solid.astype(np.float64), 1.0)
+    ijk = (pts - np.asarray(grid.origin)) / grid.spacing
+    inward = np.empty_like(pts)
+    for a in range(3):
+        step = np.zeros(3)
+        step[a] = 0.5
+        hi = ndimage.map_coordinates(smooth, (ijk + step).T, order=1, mode="nearest")
+        lo = ndimage.map_coordinates(smooth, (ijk - step).T, order=1, mode="nearest")
+        inward[:, a] = hi - lo
+    return normals * np.where(np.einsum("ij,ij->i", normals, inward) > 0, -1.0, 1.0)[:, None]
+
+
+def crease_capacities(
+    points: np.ndarray, normals: np.ndarray, graph: tuple[np.ndarray, np.ndarray], convex_weight: float = 0.2
+) -> np.ndarray:
+    """Cost of cutting each edge of ``graph``: ``1 / (1 + d / mean d)``, low across concave creases.
+
+    ``d = η (1 − n_i·n_j)`` is the angular distance of Katz & Tal (2003) with η = 1 where
+    the edge crosses a concave crease (outward normals turning towards each other,
+    ``(n_j − n_i)·(p_j − p_i) < 0``) and ``convex_weight`` elsewhere.  Values in (0, 1]; 1 on
+    a plane.
+    """
+    rows, cols = graph
+    d = points[cols] - points[rows]
+    cos = np.clip(np.einsum("ij,ij->i", normals[rows], normals[cols]), -1.0, 1.0)
+    concave = np.einsum("ij,ij->i", normals[cols] - normals[rows], d) < 0
+    dist = np.where(concave, 1.0, float(convex_weight)) * (1.0 - cos)
+    return 1.0 / (1.0 + dist / max(float(dist.mean()), 1e-12))
+
+
+def _min_cut_side(
+    weights: sp.csr_matrix, band: np.ndarray, source: np.ndarray, sink: np.ndarray
+) -> np.ndarray:
+    """Source side of the minimum cut of ``weights`` (symmetric) between the source and sink nodes.
+
+    Only edges with an end in ``band`` are cut candidates; the terminals hang on a super
+    source and sink by edges no cut can afford.  Returns the band nodes' side (True =
+    source), read from the residual graph of ``scipy.sparse.csgraph.maximum_flow``.
+    """
+    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+
+    nodes = np.flatnonzero(band | source | sink)
+    local = weights[nodes][:, nodes].tocoo()
+    inner = band[nodes[local.row]] | band[nodes[local.col]]
+    w = local.data[inner]
+    scale = min(1000.0, 2.0**29 / max(float(w.sum()), 1e-12))  # integer capacities, no int32 overflow
+    cap = np.maximum(np.rint(w * scale), 1).astype(np.int64)
+    s, t = nodes.size, nodes.size + 1
+    pos = np.full(band.size, -1, dtype=np.int64)
+    pos[nodes] = np.arange(nodes.size)
+    src, snk = pos[np.flatnonzero(source)], pos[np.flatnonzero(sink)]
+    big = int(min(cap.sum() + 1, 2**31 - 1))
+    graph = sp.csr_matrix(
+        (
+            np.concatenate([cap, np.full(src.size, big), np.full(snk.size, big)]).astype(np.int32),
+            (np.concatenate([local.row[inner], np.full(src.size, s), snk]),
+             np.concatenate([local.col[inner], src, np.full(snk.size, t)])),
+        ),
+        shape=(nodes.size + 2, nodes.size + 2),
+    )
+    flow = maximum_flow(graph, s, t).flow
+    residual = (graph - flow).tocsr()
+    residual.data[residual.data < 0] = 0
+    residual.eliminate_zeros()
+    reached = np.zeros(nodes.size + 2, dtype=bool)
+    reached[breadth_first_order(residual, s, directed=True, return_predecessors=False)] = True
+    return reached[pos[np.flatnonzero(band)]]
+
+
+def refine_boundaries(
+    labels: np.ndarray, graph: tuple[np.ndarray, np.ndarray], capacities: np.ndarray, hops: int = 6
+) -> tuple[np.ndarray, dict]:
+    """Move every boundary between two labels to the cheapest cut near it (boundaries on creases).
+
+    For each pair (a, b) of adjacent labels, in increasing order: the *band* is the points
+    of a and b within ``hops`` graph edges of a point whose neighbour carries the other
+    label; the points of a (b) just outside the band are tied to the source (sink), and
+    the band is relabelled by the minimum s–t cut with ``capacities`` as edge costs
+    (``scipy.sparse.csgraph.maximum_flow``).  With :func:`crease_capacities` the cut runs
+    along concave creases where the band holds one, otherwise along the shortest loop.
+    A boundary moves by at most ``hops`` edges; no label is created or removed unless a
+    region lies wholly inside a band (it may then shrink away).
+
+    Parameters
+    ----------
+    labels : (n,) int array
+    graph : (rows, cols)
+        Edges of a neighbourhood graph of the n points (e.g. :func:`knn_graph`); used
+        undirected.
+    capacities : (len(rows),) float
+        Positive cost of cutting each edge.
+    hops : int
+        Band half-width in edges.
+
+    Returns
+    -------
+    labels : (n,) int64
+    info : dict
+        ``pairs`` (boundaries refined), ``moved_points`` (points whose label changed).
+    """
+    rows, cols = graph
+    lab = np.asarray(labels, dtype=np.int64).copy()
+    original = lab.copy()
+    n = lab.size
+    w = sp.coo_matrix((np.asarray(capacities, dtype=np.float64), (rows, cols)), shape=(n, n)).tocsr()
+    w = (w + w.T).tocsr()  # a knn graph is not symmetric; an edge found from both ends counts twice
+    adjacency = (w > 0).astype(np.int32)
+    a, b = lab[rows], lab[cols]
+    cut = a != b
+    pairs = sorted(set(zip(np.minimum(a[cut], b[cut]).tolist(), np.maximum(a[cut], b[cut]).tolist())))
+    done = 0
+    for x, y in pairs:
+        pair = np.flatnonzero((lab == x) | (lab == y))
+        sub = adjacency[pair][:, pair].tocsr()
+        side = lab[pair]
+        e = sub.tocoo()
+        band = np.zeros(pair.size, dtype=bool)
+        band[e.row[side[e.row] != side[e.col]]] = True
+        if np.count_nonzero(band) < 4:  # the labels only touch
+            continue
+        for _ in range(int(hops)):
+            band |= (sub @ band.astype(np.int32)) > 0
+        ring = ((sub @ band.astype(np.int32)) > 0) & ~band
+        source, sink = ring & (side == x), ring & (side == y)
+        if not source.any() or not sink.any():  # one label lies wholly in the band: leave it
+            continue
+        on_source = _min_cut_side(w[pair][:, pair].tocsr(), band, source, sink)
+        lab[pair[np.flatnonzero(band)]] = np.where(on_source, x, y)
+        done += 1
+    return lab, {"pairs": done, "moved_points": int(np.count_nonzero(lab != original))}
+
+
 # --------------------------------------------------------------------------- pipeline stage
 
 
@@ -1292,6 +1471,7 @@ class _StageContext:
         self.inverse = np.asarray(dens.inverse)
         self.k = int(eig.node_values.shape[1])
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._capacities: dict[tuple, np.ndarray | None] = {}
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
@@ -1305,6 +1485,17 @@ class _StageContext:
             self._graphs[knn] = knn_graph(self.points, knn)
         return self._graphs[knn]
 
+    def crease_capacities(self, knn: int, convex_weight: float) -> np.ndarray | None:
+        """:func:`crease_capacities` on the knn graph; None when Ω encloses no solid."""
+        key = (knn, float(convex_weight))
+        if key not in self._capacities:
+            if not hasattr(self, "_normals"):
+                solid = solid_of_shell(self.mask)
+                self._normals = None if solid is None else outward_normals(self.points, self.eig.grid, solid)
+            self._capacities[key] = None if self._normals is None else crease_capacities(
+                self.points, self._normals, self.graph(knn), convex_weight)
+        return self._capacities[key]
+
 
 def _check_modes(modes: Sequence[int], k: int) -> None:
     bad = [m for m in modes if m < 1 or m >= k]
@@ -1314,6 +1505,26 @@ def _check_modes(modes: Sequence[int], k: int) -> None:
             code="invalid_parameters",
             where="segmentation.modes",
         )
+
+
+def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray, graph, min_points: int):
+    """Boundaries on creases (:func:`refine_boundaries`) and the clean-up again; labels and the stats entry."""
+    t0 = time.perf_counter()
+    info = {"enabled": bool(params.refine), "applied": False, "pairs": 0, "moved_points": 0,
+            "hops": int(params.refine_hops)}
+    if not params.refine or np.unique(labels).size < 2:
+        return labels, info
+    capacities = ctx.crease_capacities(params.cleanup_knn, params.refine_convex_weight)
+    if capacities is None:
+        info["reason"] = "the shell encloses nothing (no inside to orient the normals)"
+        return labels, info
+    refined, moved = refine_boundaries(labels, graph, capacities, params.refine_hops)
+    if params.cleanup and min_points > 1:  # a cut may leave a sliver behind
+        refined, again = coherent_parts(refined, graph, min_points)
+        moved["moved_points"] = int(np.count_nonzero(refined != labels))
+        moved["merged_pieces_after"] = again["merged_pieces"]
+    info.update(applied=True, **moved, seconds=time.perf_counter() - t0)
+    return refined, info
 
 
 def _finish(
@@ -1344,7 +1555,9 @@ def _finish(
         cleanup = {"merged_pieces": 0, "merged_points": 0, "pieces": int(count), "rounds": 0, "min_points": 0}
     cleanup["enabled"] = bool(params.cleanup)
     cleanup["knn"] = int(params.cleanup_knn)
-    _, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
+    distinct, refine = _refine(ctx, params, distinct, graph, min_points)
+    count, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
+    cleanup["pieces"] = int(count)
     labels = distinct[ctx.inverse].astype(np.int32)
     t1 = time.perf_counter()
 
@@ -1374,6 +1587,7 @@ def _finish(
         "algorithm": solve["algorithm"],
         "mode_rms": [float(v) for v in rms],
         "cleanup": cleanup,
+        "refine": refine,
         **{key: value for key, value in solve.items() if key not in ("algorithm", "energies", "iterations", "stop_reason")},
         **seconds,
         "seconds_map": t1 - t0,

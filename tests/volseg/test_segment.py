@@ -400,8 +400,9 @@ def test_segment_eigenfunctions_result(dumbbell_shell):
     f2 = p[:, 1]
     dens, eig = _synthetic_stage_inputs(dumbbell_shell, [f2, f1])
     calls = []
+    # the points here fill the shell (grid nodes), so PCA normals mean nothing: no crease refinement
     res = S.segment_eigenfunctions(
-        dens, eig, SegmentationParams(regions=2, modes=[2]), progress=lambda fr, msg: calls.append(fr)
+        dens, eig, SegmentationParams(regions=2, modes=[2], refine=False), progress=lambda fr, msg: calls.append(fr)
     )
     assert isinstance(res, SegmentationResult)
     n_input = dens.inverse.shape[0]
@@ -451,7 +452,8 @@ def test_segment_eigenfunctions_four_regions_kmeans(four_ball_shell):
     f = [np.tanh(p[:, 0] / 0.5) + 0.3 * rng.standard_normal(len(p)),
          np.tanh((np.abs(p[:, 0]) - 3.0) / 0.5) + 0.3 * rng.standard_normal(len(p))]
     dens, eig = _synthetic_stage_inputs(four_ball_shell, f)
-    res = S.segment_eigenfunctions(dens, eig, SegmentationParams(regions=4, init="kmeans"))
+    # points fill the shell here (grid nodes): no crease refinement
+    res = S.segment_eigenfunctions(dens, eig, SegmentationParams(regions=4, init="kmeans", refine=False))
     pts = dens.points[dens.inverse]
     assert len(res.regions) == 4
     assert [r["nodes"] for r in res.regions] == sorted((r["nodes"] for r in res.regions), reverse=True)
@@ -563,3 +565,109 @@ def test_isolated_nodes_and_tiny_components(dumbbell_shell):
     lab_full[mask2] = labels
     assert lab_full[i, j, k] == 1  # ψ = 0: region 2 (f < 0)
     assert matched_accuracy(lab_full[mask], (p[:, 0] < 0).astype(int)) >= 0.99
+
+
+# --------------------------------------------------------------------------- boundaries on creases
+
+
+def test_crease_capacities_match_the_angular_distance():
+    """Plane edge 1; across a concave right angle 1/(1 + 1/d̄); across a convex one 1/(1 + η/d̄), d̄ the mean."""
+    e = 0.1
+    points = np.array([[e, 0, 0], [0, 0, e],      # concave corner: solid = {z < 0} ∪ {x < 0}
+                       [-e, 0, 0], [0, 0, -e],    # convex corner: solid = {z < 0} ∩ {x < 0}
+                       [1, 0, 0], [1 + e, 0, 0]])  # a plane
+    normals = np.array([[0, 0, 1], [1, 0, 0], [0, 0, 1], [1, 0, 0], [0, 0, 1], [0, 0, 1]], dtype=float)
+    graph = (np.array([0, 2, 4]), np.array([1, 3, 5]))
+    cap = S.crease_capacities(points, normals, graph, convex_weight=0.2)
+    mean = (1.0 + 0.2 + 0.0) / 3
+    np.testing.assert_allclose(cap, [1 / (1 + 1 / mean), 1 / (1 + 0.2 / mean), 1.0])
+    np.testing.assert_allclose(S.crease_capacities(points[:, [2, 1, 0]], normals[:, [2, 1, 0]], graph, 0.2), cap)
+
+
+def test_solid_of_a_closed_shell_and_none_for_an_open_one():
+    n = 41
+    x = (np.arange(n) - n // 2)[:, None, None]
+    y, z = x.transpose(1, 0, 2), x.transpose(2, 1, 0)
+    r = np.sqrt(x**2 + y**2 + z**2)
+    shell = np.abs(r - 12) <= 1.5  # a sphere of radius 12 spacings, 3 thick
+    solid = S.solid_of_shell(shell)
+    assert solid is not None
+    assert solid.sum() == pytest.approx(4 / 3 * np.pi * 12**3, rel=0.05)  # the inside and the shell's inner half
+    assert not solid[r > 13.6].any() and solid[r < 10].all()
+    open_shell = shell & (z < 8)  # a cap cut off: the outside floods in
+    assert S.solid_of_shell(open_shell) is None
+
+
+@pytest.fixture(scope="module")
+def two_balls_shell():
+    """Two unit balls at x = ±1.5 joined by a bar of radius 0.25: concave creases at |x| = √(1 − 0.25²) − … ."""
+    from volseg import shapes
+    from volseg.pipeline import compute_density
+
+    pts = shapes.balls_in_a_row(n=2400, count=2, seed=3)
+    dens = compute_density(pts)
+    grid = dens.grid
+    mask = np.asarray(dens.phi) >= 1.0
+    return pts, dens, grid, mask
+
+
+JUNCTION = 1.5 - np.sqrt(1 - 0.25**2)  # |x| where the bar meets a ball
+
+
+def test_outward_normals_point_away_from_the_balls(two_balls_shell):
+    pts, dens, grid, mask = two_balls_shell
+    solid = S.solid_of_shell(mask)
+    assert solid is not None
+    normals = S.outward_normals(pts, grid, solid)
+    on_ball = np.abs(pts[:, 0]) > 1.2  # away from the bar
+    centre = np.where(pts[:, 0:1] > 0, [[1.5, 0, 0]], [[-1.5, 0, 0]])
+    radial = (pts - centre) / np.linalg.norm(pts - centre, axis=1, keepdims=True)
+    cos = np.einsum("ij,ij->i", normals, radial)[on_ball]
+    assert np.mean(cos > 0.9) > 0.97
+
+
+def test_refine_moves_a_boundary_onto_the_concave_crease(two_balls_shell):
+    pts, dens, grid, mask = two_balls_shell
+    solid = S.solid_of_shell(mask)
+    graph = S.knn_graph(pts, 8)
+    cap = S.crease_capacities(pts, S.outward_normals(pts, grid, solid), graph)
+    start = (pts[:, 0] > -0.85).astype(np.int64)  # a cut through the left ball, 0.3 off its junction
+    labels, info = S.refine_boundaries(start, graph, cap, hops=6)
+    rows, cols = graph
+    on_cut = np.unique(rows[labels[rows] != labels[cols]])
+    assert info["pairs"] == 1 and info["moved_points"] == int(np.count_nonzero(labels != start)) > 0
+    assert np.abs(np.median(pts[on_cut, 0]) + JUNCTION) < 0.12  # the cut now runs round the left junction
+    truth = (pts[:, 0] > -JUNCTION).astype(np.int64)
+    assert np.mean(labels == truth) > 0.98 > np.mean(start == truth)
+    # with equal capacities the cheapest cut is still round the bar, but anywhere along it
+    flat, _ = S.refine_boundaries(start, graph, np.ones(rows.size), hops=6)
+    assert np.mean(flat == truth) < np.mean(labels == truth)
+
+
+def test_refine_leaves_a_cut_on_the_crease_and_is_reported(two_balls_shell):
+    pts, dens, grid, mask = two_balls_shell
+    solid = S.solid_of_shell(mask)
+    graph = S.knn_graph(pts, 8)
+    cap = S.crease_capacities(pts, S.outward_normals(pts, grid, solid), graph)
+    at_crease = (pts[:, 0] > -JUNCTION).astype(np.int64)
+    labels, info = S.refine_boundaries(at_crease, graph, cap, hops=6)
+    assert np.mean(labels == at_crease) > 0.99
+    assert info["moved_points"] == int(np.count_nonzero(labels != at_crease))
+    # only touching labels (no band): nothing to do
+    lone = np.zeros(pts.shape[0], dtype=np.int64)
+    lone[int(np.argmax(pts[:, 0]))] = 1
+    same, info = S.refine_boundaries(lone, graph, cap)
+    assert info["pairs"] == 0 and np.array_equal(same, lone)
+
+
+def test_segmentation_reports_the_refinement_and_can_switch_it_off(dumbbell_pipeline):
+    from volseg.pipeline import compute_segmentation
+
+    pts, dens, eig = dumbbell_pipeline
+    on = compute_segmentation(dens, eig, SegmentationParams(regions=3))
+    off = compute_segmentation(dens, eig, SegmentationParams(regions=3, refine=False))
+    r_on, r_off = on.stats["refine"], off.stats["refine"]
+    assert r_on["enabled"] and r_on["applied"] and r_on["pairs"] >= 2 and r_on["hops"] == 6
+    assert not r_off["enabled"] and not r_off["applied"] and r_off["moved_points"] == 0
+    assert r_on["moved_points"] == int(np.count_nonzero(on.labels != off.labels))
+    assert np.array_equal(on.node_labels, off.node_labels)  # the solver's labels are untouched
