@@ -1,25 +1,28 @@
-"""Does concavity help the automatic segmentation?  Two post-processings measured on the 38 PSB models.
+"""Does concavity help the automatic segmentation?  Post-processings measured on the 38 PSB models.
 
     python benchmarks/bench_concavity.py --cache-dir ~/.cache/volseg/evaluate [--jobs 2] [--models 1,34]
+        [--noise 1] [--tau 0.4 0.5] [--hops 4 6] [--normals pca12 pca30 grad1] [--node-hops 2 4 6]
 
-Both start from the default automatic segmentation (``volseg evaluate --protocol auto``) on the
-cached density and eigen stages, and both need to know which side of the surface is inside, which
-the shell Ω alone does not tell: the **solid** here is the grid complement of Ω that the outside
-cannot reach (a flood fill from the grid's border), plus the half of the shell nearer to it.
-Where the fill finds no inside (Ω not closed: 5 of the 38 models) the labels are left as they are.
+Every variant starts from the automatic segmentation (``volseg evaluate --protocol auto``) without
+the library's boundary refinement (``SegmentationParams(refine=False)``), on the cached density and
+eigen stages (``--noise`` as in ``volseg evaluate``).  All need to know which side of the surface is
+inside: :func:`volseg.creases.solid_of_shell` (5 of the 38 models enclose nothing; their labels
+stay as they are).
 
 * ``merge τ`` — concavity by the volume integral invariant (Pottmann et al. 2007): the fraction
   of a ball of radius ``--radius`` grid spacings around a point that lies in the solid, 0.5 on a
   plane, more in a crease; turned into its rank among the model's points (so that τ means the same
   on thin and thick shapes).  Adjacent regions whose boundary (knn edges between them) has a mean
   rank below τ are merged, least concave first, until none is left.
-* ``min-cut h`` — every boundary between two regions is moved to the cheapest cut within ``h``
-  knn hops of it (``scipy.sparse.csgraph.maximum_flow``), with capacities 1 / (1 + d/d̄), d the
-  angular distance η(1 − n_i·n_j) of the PCA normals (oriented by the solid), η = 1 across a concave
-  crease and ``--eta`` across a convex one (Katz & Tal 2003).
+* ``min-cut h, normals X`` — :func:`volseg.segment.refine_boundaries` on the points' 8-nearest-
+  neighbour graph with :func:`volseg.creases.crease_capacities` of normals X: ``pcaK`` (PCA of K
+  neighbours, :func:`volseg.creases.outward_normals`) or ``gradS`` (the solid's gradient, σ = S
+  spacings), then the clean-up again.
+* ``node min-cut h`` — the same on the grid graph of Ω with :func:`volseg.creases.solid_normals`,
+  before the labels go to the points: what the library does (``refine=True``, h = ``refine_hops``).
 
 Prints the 38-model averages of the five PSB metrics per variant (lower is better) and the
-mean K.  The figures are in docs/evaluation.md.
+mean K.  The figures are in docs/method.md §7 and docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -29,10 +32,7 @@ import logging
 from multiprocessing import Pool
 
 import numpy as np
-import scipy.sparse as sp
 from scipy import ndimage
-from scipy.sparse.csgraph import breadth_first_order, maximum_flow
-from scipy.spatial import cKDTree
 from scipy.stats import rankdata
 
 from volseg.evaluate import (
@@ -43,26 +43,22 @@ from volseg.evaluate import (
     _stages,
     face_segmentation,
     load_models,
+    noisy_points,
     score_segmentation,
 )
+from volseg.creases import crease_capacities, outward_normals, solid_normals, solid_of_shell
 from volseg.metrics import MeshMetricsContext
-from volseg.segment import _StageContext, knn_graph, segment_eigenfunctions_many
+from volseg.segment import (
+    _StageContext,
+    coherent_parts,
+    grid_graph,
+    knn_graph,
+    refine_boundaries,
+    segment_eigenfunctions_many,
+)
 
 log = logging.getLogger("bench_concavity")
 METRICS = ("CD", "HD", "RI_error", "GCE_facecount", "LCE_facecount")
-
-
-def solid_of_shell(mask: np.ndarray) -> np.ndarray | None:
-    """Inside of the closed shell ``mask`` plus the inner half of the shell; None when nothing is enclosed."""
-    comp, _ = ndimage.label(~mask)
-    faces = [comp[0], comp[-1], comp[:, 0], comp[:, -1], comp[:, :, 0], comp[:, :, -1]]
-    border = np.unique(np.concatenate([f.ravel() for f in faces]))
-    outside = np.isin(comp, border[border > 0])
-    inside = ~mask & ~outside
-    if not inside.any():
-        return None
-    nearer_inside = ndimage.distance_transform_edt(~inside) < ndimage.distance_transform_edt(~outside)
-    return inside | (mask & nearer_inside)
 
 
 def integral_invariant(points: np.ndarray, grid, solid: np.ndarray, radius: float) -> np.ndarray:
@@ -78,18 +74,13 @@ def integral_invariant(points: np.ndarray, grid, solid: np.ndarray, radius: floa
     return ndimage.map_coordinates(volume, ijk, order=1, mode="nearest")
 
 
-def oriented_normals(points: np.ndarray, grid, solid: np.ndarray, k: int = 12) -> np.ndarray:
-    """PCA normals of the k nearest neighbours, turned to point away from the solid."""
-    _, nb = cKDTree(points).query(points, k=k + 1)
-    centred = points[nb] - points[nb].mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
-    normals = vecs[:, :, 0]
-    smooth = ndimage.gaussian_filter(solid.astype(np.float64), 1.0)
+def gradient_normals(points: np.ndarray, grid, solid: np.ndarray, sigma: float) -> np.ndarray:
+    """Normals from the gradient of the solid's indicator smoothed by a Gaussian of ``sigma`` spacings."""
+    smooth = ndimage.gaussian_filter(solid.astype(np.float64), sigma)
     ijk = ((points - np.asarray(grid.origin)) / grid.spacing).T
-    inward = np.stack([ndimage.map_coordinates(np.gradient(smooth, axis=a), ijk, order=1, mode="nearest")
-                       for a in range(3)], axis=1)
-    sign = np.where(np.einsum("ij,ij->i", normals, inward) > 0, -1.0, 1.0)
-    return normals * sign[:, None]
+    g = np.stack([ndimage.map_coordinates(np.gradient(smooth, axis=a), ijk, order=1, mode="nearest")
+                  for a in range(3)], axis=1)
+    return -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
 
 
 def merge_by_concavity(labels: np.ndarray, rows: np.ndarray, cols: np.ndarray, rank: np.ndarray, tau: float):
@@ -113,72 +104,34 @@ def merge_by_concavity(labels: np.ndarray, rows: np.ndarray, cols: np.ndarray, r
         lab[lab == gone] = keep
 
 
-def crease_capacities(points, normals, rows, cols, eta_convex: float) -> np.ndarray:
-    d = points[cols] - points[rows]
-    cos = np.clip(np.einsum("ij,ij->i", normals[rows], normals[cols]), -1.0, 1.0)
-    concave = np.einsum("ij,ij->i", normals[cols] - normals[rows], d) < 0
-    dist = np.where(concave, 1.0, eta_convex) * (1.0 - cos)
-    return 1.0 / (1.0 + dist / max(float(dist.mean()), 1e-12))
+def _normals(points, grid, solid, kind: str) -> np.ndarray:
+    """'pcaK' = PCA of the K nearest points (the library's is pca12), 'gradS' = solid gradient, σ = S."""
+    if kind.startswith("pca"):
+        return outward_normals(points, grid, solid, k=int(kind[3:]))
+    return gradient_normals(points, grid, solid, float(kind[4:]))
 
 
-def min_cut_boundaries(labels, rows, cols, capacity, hops: int, scale: int = 1000) -> np.ndarray:
-    """Move each two-region boundary to the minimum cut within ``hops`` knn hops of it."""
-    lab = labels.copy()
-    n = lab.size
-    w = sp.coo_matrix((capacity, (rows, cols)), shape=(n, n)).tocsr()
-    w = (w + w.T).tocsr()
-    adjacency = (w > 0).astype(np.int8)
-    a, b = lab[rows], lab[cols]
-    cut = a != b
-    pairs = sorted(set(zip(np.minimum(a[cut], b[cut]).tolist(), np.maximum(a[cut], b[cut]).tolist())))
-    for x, y in pairs:
-        pair = np.flatnonzero((lab == x) | (lab == y))
-        sub = adjacency[pair][:, pair]
-        lp = lab[pair]
-        e = sub.tocoo()
-        band = np.zeros(pair.size, dtype=bool)
-        band[e.row[lp[e.row] != lp[e.col]]] = True
-        if band.sum() < 4:
-            continue
-        for _ in range(hops):
-            band |= (sub @ band.astype(np.int8)) > 0
-        ring = ((sub @ band.astype(np.int8)) > 0) & ~band
-        source, sink = ring & (lp == x), ring & (lp == y)
-        if not source.any() or not sink.any():
-            continue
-        nodes = np.flatnonzero(band | ring)
-        local = w[pair[nodes]][:, pair[nodes]].tocoo()
-        inner = band[nodes[local.row]] | band[nodes[local.col]]
-        cap = np.maximum((local.data[inner] * scale).astype(np.int64), 1)
-        s, t = nodes.size, nodes.size + 1
-        pos = np.full(pair.size, -1)
-        pos[nodes] = np.arange(nodes.size)
-        src, snk = pos[np.flatnonzero(source)], pos[np.flatnonzero(sink)]
-        big = int(cap.sum()) + 1
-        graph = sp.csr_matrix(
-            (np.concatenate([cap, np.full(src.size, big), np.full(snk.size, big)]).astype(np.int32),
-             (np.concatenate([local.row[inner], np.full(src.size, s), snk]),
-              np.concatenate([local.col[inner], src, np.full(snk.size, t)]))),
-            shape=(nodes.size + 2,) * 2,
-        )
-        flow = maximum_flow(graph, s, t).flow
-        residual = (graph - flow).tocsr()
-        residual.data[residual.data < 0] = 0
-        residual.eliminate_zeros()
-        reached = np.zeros(nodes.size + 2, dtype=bool)
-        reached[breadth_first_order(residual, s, directed=True, return_predecessors=False)] = True
-        in_band = pos[np.flatnonzero(band)]
-        lab[pair[nodes[in_band]]] = np.where(reached[in_band], x, y)
-    return lab
+def node_refined_labels(ctx, node_labels, solid, hops, eta):
+    """The library's refinement (grid graph of Ω, normals of the solid) on the solver's node labels, then to points."""
+    n = int(ctx.mask.sum())
+    coords = ctx.eig.grid.node_coordinates(np.flatnonzero(ctx.mask.ravel()))
+    graph = grid_graph(ctx.mask)
+    capacity = crease_capacities(coords, solid_normals(solid, ctx.mask), graph, eta)
+    refined, _ = refine_boundaries(np.asarray(node_labels, dtype=np.int64)[ctx.order], graph, capacity, hops)
+    eig_to_c = np.empty(n, dtype=np.int64)
+    eig_to_c[ctx.order] = np.arange(n)  # ctx.order: C order -> eig order
+    return refined[eig_to_c[ctx.nearest]]
 
 
 def _one(task) -> dict:
-    psb, model_id, cache_dir, taus, hops, radius, eta = task
+    psb, model_id, cache_dir, a = task
     model = load_models(psb, [model_id])[0]
-    config = BenchmarkConfig()
-    points = model.mesh.vertices
+    config = BenchmarkConfig(noise=a.noise / 100.0)
+    points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
     dens, eig, _ = _stages(points, config, StageCache(cache_dir))
-    base = segment_eigenfunctions_many(dens, eig, config.segmentation, ["auto"])[0].labels.astype(np.int64)
+    params = config.segmentation.model_copy(update={"refine": False})
+    result = segment_eigenfunctions_many(dens, eig, params, ["auto"])[0]
+    base = result.labels.astype(np.int64)
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
 
@@ -186,16 +139,29 @@ def _one(task) -> dict:
         metrics = _mean_metrics(score_segmentation(context, face_segmentation(model.mesh, labels), humans))
         return {**metrics, "K": float(np.unique(labels).size)}
 
-    out = {"default": score(base)}
+    out = {"no refinement": score(base)}
     solid = solid_of_shell(_StageContext(dens, eig).mask)
-    rows, cols = knn_graph(points, 8)
+    graph = knn_graph(points, 8)
+    min_points = int(np.ceil(params.cleanup_fraction * points.shape[0]))
     if solid is not None:
-        rank = rankdata(integral_invariant(points, dens.grid, solid, radius)) / points.shape[0]
-        capacity = crease_capacities(points, oriented_normals(points, dens.grid, solid), rows, cols, eta)
-    for tau in taus:
-        out[f"merge τ={tau}"] = score(base if solid is None else merge_by_concavity(base, rows, cols, rank, tau))
-    for h in hops:
-        out[f"min-cut h={h}"] = score(base if solid is None else min_cut_boundaries(base, rows, cols, capacity, h))
+        rank = rankdata(integral_invariant(points, dens.grid, solid, a.radius)) / points.shape[0]
+    for tau in a.tau:
+        out[f"merge τ={tau}"] = score(base if solid is None else merge_by_concavity(base, *graph, rank, tau))
+    for kind in a.normals:
+        capacity = None if solid is None else crease_capacities(points, _normals(points, dens.grid, solid, kind),
+                                                                graph, a.eta)
+        for h in a.hops:
+            labels = base
+            if capacity is not None:  # as volseg.segment._refine: the cut, then the clean-up again
+                labels, _ = coherent_parts(refine_boundaries(base, graph, capacity, h)[0], graph, min_points)
+            out[f"min-cut h={h}, normals {kind}"] = score(labels)
+    ctx = _StageContext(dens, eig)
+    for h in a.node_hops:
+        labels = base
+        if solid is not None:
+            labels = node_refined_labels(ctx, result.node_labels, solid, h, a.eta)[dens.inverse]
+            labels, _ = coherent_parts(labels, graph, min_points)
+        out[f"node min-cut h={h}"] = score(labels)
     log.info("model %s done", model_id)
     return out
 
@@ -208,17 +174,19 @@ def main() -> None:
     ap.add_argument("--models", default=None, help="comma-separated ids (default all)")
     ap.add_argument("--cache-dir", default=str(default_cache_dir()), help="the stage cache of volseg evaluate")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--noise", type=float, default=0.0, help="Gaussian noise, per cent of the bounding-box diagonal")
     ap.add_argument("--tau", type=float, nargs="*", default=[0.4, 0.5, 0.6])
-    ap.add_argument("--hops", type=int, nargs="*", default=[1, 2, 4])
+    ap.add_argument("--hops", type=int, nargs="*", default=[1, 2, 4, 6, 8])
+    ap.add_argument("--node-hops", type=int, nargs="*", default=[], help="bands of the grid-graph variant")
+    ap.add_argument("--normals", nargs="*", default=["pca12"], help="pcaK and/or gradS (see _normals)")
     ap.add_argument("--radius", type=float, default=4.0, help="integral-invariant ball radius, grid spacings")
     ap.add_argument("--eta", type=float, default=0.2, help="weight of convex creases in the angular distance")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     ids = a.models.split(",") if a.models else [m.model_id for m in load_models(a.psb)]
-    tasks = [(a.psb, mid, a.cache_dir, a.tau, a.hops, a.radius, a.eta) for mid in ids]
     with Pool(a.jobs) as pool:
-        results = pool.map(_one, tasks)
-    print(f"{len(results)} models")
+        results = pool.map(_one, [(a.psb, mid, a.cache_dir, a) for mid in ids])
+    print(f"{len(results)} models, noise {a.noise} %")
     print("| variant | CD | HD | 1−RI | GCE | LCE | mean K |")
     print("|---|---|---|---|---|---|---|")
     for variant in results[0]:

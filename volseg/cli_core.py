@@ -71,6 +71,19 @@ def _add_eigen_options(p: argparse.ArgumentParser) -> None:
                         "baseline: eigenfunctions of the point-cloud Laplacian (robust-laplacian) of the points")
     g.add_argument("--surface-neighbors", type=int, default=e.surface_neighbors,
                    help="neighbours per point of the surface baseline's Laplacian")
+    add_conductivity_options(g)
+
+
+def add_conductivity_options(g) -> None:
+    """``--conductivity`` and its two parameters (``volseg eigen/segment`` and ``volseg evaluate``)."""
+    e = EigenParams()
+    g.add_argument("--conductivity", choices=["none", "crease"], default=e.conductivity,
+                   help="κ in the stiffness: 'crease' = low on concave creases, so parts meeting at one couple "
+                        "weakly (an experiment, docs/evaluation.md)")
+    g.add_argument("--crease-scale", type=float, default=e.crease_scale,
+                   help="with --conductivity crease: κ = 1/(1 + d/scale), d the angular distance at the point")
+    g.add_argument("--crease-floor", type=float, default=e.crease_floor,
+                   help="with --conductivity crease: the smallest κ")
 
 
 def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> None:
@@ -94,6 +107,10 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> Non
     g.add_argument("--cleanup-fraction", type=float, default=s.cleanup_fraction,
                    help="coherent parts: merge connected pieces smaller than this fraction of the points")
     g.add_argument("--no-cleanup", action="store_true", help="keep stray pieces (no coherent-parts clean-up)")
+    g.add_argument("--no-refine", action="store_true",
+                   help="leave the boundaries where the solver put them (no move onto concave creases)")
+    g.add_argument("--refine-hops", type=int, default=s.refine_hops,
+                   help="boundaries on creases: how far (grid spacings) a boundary may move")
     g.add_argument("--mu", type=float, default=s.mu, help="split-Bregman penalty μ")
     g.add_argument("--seg-tol", type=float, default=s.tol, help="ε0: stop when ‖ψⁿ⁺¹−ψⁿ‖/√n ≤ this")
     g.add_argument("--max-iter", type=int, default=s.max_iter, help="N0: at most this many iterations")
@@ -122,7 +139,8 @@ def _density_params(a) -> tuple[DensityParams, GridParams]:
 def _eigen_params(a) -> EigenParams:
     return EigenParams(k=a.k, operator=a.operator, normal_weight=a.normal_weight,
                        level_measure=a.level_measure, quadrature=a.quadrature,
-                       solver=a.solver, tol=a.tol, method=a.method, surface_neighbors=a.surface_neighbors)
+                       solver=a.solver, tol=a.tol, method=a.method, surface_neighbors=a.surface_neighbors,
+                       conductivity=a.conductivity, crease_scale=a.crease_scale, crease_floor=a.crease_floor)
 
 
 def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
@@ -131,6 +149,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
     return SegmentationParams(regions=a.regions if regions is None else regions, modes=modes,
                               algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
+                              refine=not a.no_refine, refine_hops=a.refine_hops,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
 
@@ -283,6 +302,12 @@ def cmd_segment(a) -> int:
                     f"{cl.get('merged_points', 0)} points, below {cl.get('min_points', 0)} points)")
     else:
         coherent = f"{seg.stats.get('parts')} connected parts (no clean-up)"
+    rf = seg.stats.get("refine", {})
+    if rf.get("applied"):
+        n_b = rf.get("pairs", 0)
+        coherent += f"; {rf.get('moved_nodes', 0)} nodes moved onto creases across {n_b} boundar{'y' if n_b == 1 else 'ies'}"
+    elif rf.get("enabled"):
+        coherent += f"; boundaries not refined: {rf.get('reason', 'one region')}"
     print(
         f"{len(seg.regions)} regions ({sizes} points) in {coherent} from modes {seg.modes}; {seg.iterations} iterations "
         f"({seg.stop_reason}); seconds: read {t_read:.2f}, density {dens.stats.get('seconds_radii', 0) + dens.stats.get('seconds_density', 0):.2f}, "

@@ -51,7 +51,7 @@ import numpy as np
 from .errors import NumericalError, VolsegError
 from .mesh import TriMesh, read_off_mesh, read_seg, split_into_connected_parts, vertex_labels_to_faces
 from .metrics import METRIC_NAMES, MeshMetricsContext, evaluate_pair
-from .cli_core import add_segment_options, segment_params
+from .cli_core import add_conductivity_options, add_segment_options, segment_params
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams, eigen_key, grid_key, stage_key
 
 log = logging.getLogger(__name__)
@@ -473,6 +473,7 @@ def evaluate_model(
             "segments": int(np.unique(faces_of["auto"]).size),
             "modes": res.modes,
             "cleanup": res.stats["cleanup"],
+            "refine": res.stats["refine"],
         }
     if "by-segmentation" in config.protocols:
         rows, per_seg = [], []
@@ -826,7 +827,9 @@ def cmd_evaluate(a) -> int:
     try:
         config = BenchmarkConfig(
             grid=GridParams(spacing_factor=a.spacing_factor),
-            eigen=EigenParams(k=a.k, method=a.method, solver=a.solver or _benchmark_solver()),
+            eigen=EigenParams(k=a.k, method=a.method, solver=a.solver or _benchmark_solver(),
+                              conductivity=a.conductivity, crease_scale=a.crease_scale,
+                              crease_floor=a.crease_floor),
             segmentation=segment_params(a, regions="auto"),
             protocols=tuple(a.protocol) if a.protocol else PROTOCOLS,
             noise=a.noise / 100.0,
@@ -909,5 +912,6 @@ def register(sub) -> None:
     p.add_argument("--table", nargs="+", default=None, metavar="RESULT.json",
                    help="print the table of earlier results (-o files) side by side instead of running")
     p.add_argument("--no-categories", action="store_true", help="with --table: no per-category table")
+    add_conductivity_options(p.add_argument_group("operator (volumetric method)"))
     add_segment_options(p, regions=False)
     p.set_defaults(func=cmd_evaluate)

@@ -55,6 +55,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -103,6 +104,15 @@ class QuadratureData:
     cells: np.ndarray  # (c,) flat index of each active cell's lower corner node
     weights: np.ndarray  # (c, Q) w_q h³ ‖∇φ‖ χ(φ ≥ 1), or ‖∇ log φ‖ (level_measure)
     normals: np.ndarray  # (c, Q, 3)
+    conductivity: np.ndarray | None = None  # (c, Q) κ of the stiffness (None: 1)
+
+    def gauss_points(self, grid: Grid, n_gauss: int) -> np.ndarray:
+        """(c, Q, 3) coordinates of the Gauss points (cell = [node, node + 1] per axis)."""
+        x, _ = np.polynomial.legendre.leggauss(n_gauss)
+        s = 0.5 * (x + 1.0)
+        local = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)  # C order, as cell_tables
+        ijk = np.stack(np.unravel_index(self.cells, grid.shape), axis=1)
+        return np.asarray(grid.origin) + grid.spacing * (ijk[:, None, :] + local[None, :, :])
 
 
 @dataclass
@@ -185,7 +195,7 @@ class FemSystem:
             n = q.normals[sl]
             total = grad[0] ** 2 + grad[1] ** 2 + grad[2] ** 2
             along = (grad[0] * n[:, None, :, 0] + grad[1] * n[:, None, :, 1] + grad[2] * n[:, None, :, 2]) ** 2
-            w = q.weights[sl][:, None, :]
+            w = (q.weights[sl] if q.conductivity is None else q.weights[sl] * q.conductivity[sl])[:, None, :]
             normal += (w * along).sum(axis=(0, 2))
             tangential += (w * (total - along)).sum(axis=(0, 2))
         return tangential, normal
@@ -307,7 +317,8 @@ def _local_matrices(quad: QuadratureData, sl: slice, n_gauss: int, h: float, eps
     mass_t, stiff_t = _pair_tables(n_gauss, h)
     w = quad.weights[sl]
     n = quad.normals[sl]
-    coeff = [w] + [-(1.0 - eps) * w * n[:, :, d] * n[:, :, e] for d, e in _NORMAL_PAIRS]
+    ws = w if quad.conductivity is None else w * quad.conductivity[sl]  # κ scales the stiffness only
+    coeff = [ws] + [-(1.0 - eps) * ws * n[:, :, d] * n[:, :, e] for d, e in _NORMAL_PAIRS]
     return w @ mass_t, np.concatenate(coeff, axis=1) @ stiff_t
 
 
@@ -461,7 +472,12 @@ def _fold(upper: sp.csr_matrix, ext: sp.csr_matrix, ext_t: sp.csr_matrix, diag: 
     return (x + x.T - sp.diags(d)).tocsr()
 
 
-def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -> FemSystem:
+def assemble(
+    phi: np.ndarray,
+    grid: Grid,
+    params: EigenParams = EigenParams(),
+    conductivity: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> FemSystem:
     """Basis, stiffness and mass matrices for φ on ``grid`` (see module doc).
 
     Parameters
@@ -471,6 +487,10 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     grid : Grid
     params : EigenParams
         ``operator``, ``normal_weight`` and ``quadrature`` are used here.
+    conductivity : callable, optional
+        ``κ(x)`` for an (m, 3) array of positions, positive: the stiffness becomes
+        ``∫ κ ⟨(P + ε n nᵀ)∇f, ∇h⟩ w`` (the mass is unchanged), so the eigenfunctions
+        may change fast where κ is small.  None = 1 (the paper's operator).
 
     Returns
     -------
@@ -479,6 +499,9 @@ def assemble(phi: np.ndarray, grid: Grid, params: EigenParams = EigenParams()) -
     t0 = time.perf_counter()
     eps = params.effective_normal_weight
     quad = _active_cells(phi, grid, params.quadrature, params.effective_level_measure)
+    if conductivity is not None:
+        xyz = quad.gauss_points(grid, params.quadrature)
+        quad.conductivity = np.asarray(conductivity(xyz.reshape(-1, 3)), dtype=np.float64).reshape(quad.weights.shape)
     offs = _flat_offsets(local_offsets(), grid.shape)
     all_index = np.unique((quad.cells[:, None] + offs[None, :]).ravel())
     t1 = time.perf_counter()

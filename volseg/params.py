@@ -166,6 +166,21 @@ class EigenParams(_Model):
     surface_neighbors: int = Field(
         30, ge=6, le=100, description="Neighbours per point of the surface baseline's point-cloud Laplacian."
     )
+    conductivity: Literal["none", "crease"] = Field(
+        "none",
+        description="κ in the stiffness, ∫ κ ⟨(P + ε n nᵀ)∇f, ∇h⟩ w: 'none' = 1 (the paper); 'crease' = low on "
+        "the concave creases of the surface (volseg.creases.crease_conductivity of the points, carried to the "
+        "Gauss points by inverse-distance weights of the 4 nearest points), so that parts meeting at a crease "
+        "couple weakly and the low modes change across it.  Needs a closed shell (κ = 1 otherwise, reported). "
+        "An experiment: docs/evaluation.md has what it does on the benchmark.",
+    )
+    crease_scale: float = Field(
+        0.05, gt=0, le=10, description="With conductivity 'crease': κ = 1/(1 + d/crease_scale), d the angular "
+        "distance η(1 − n_i·n_j) of the point's sharpest edge."
+    )
+    crease_floor: float = Field(
+        0.02, gt=0, le=1, description="With conductivity 'crease': the smallest κ."
+    )
 
     @property
     def effective_level_measure(self) -> str:
@@ -265,13 +280,13 @@ class SegmentationParams(_Model):
     cleanup_knn: int = Field(8, ge=2, le=64, description="k of the k-nearest-neighbour graph of the clean-up.")
     refine: bool = Field(
         True,
-        description="Boundaries on creases: after the clean-up, every boundary between two regions moves to "
-        "the minimum cut of the points' k-nearest-neighbour graph within refine_hops edges of it, with "
-        "capacities that are small across concave creases (normals oriented by the inside of Ω's closed "
-        "shell; skipped when the shell encloses nothing).  See docs/method.md §8.",
+        description="Boundaries on creases: before the labels go to the points, every boundary between two "
+        "regions moves to the minimum cut of the grid graph of Ω within refine_hops grid edges of it, with "
+        "capacities that are small across concave creases (normals of the solid Ω's closed shell bounds; "
+        "skipped when the shell encloses nothing).  See docs/method.md §7.",
     )
     refine_hops: int = Field(
-        6, ge=1, le=50, description="Width of the band a boundary may move in, in k-nearest-neighbour edges."
+        4, ge=1, le=50, description="Width of the band a boundary may move in, in grid edges (spacings)."
     )
     refine_convex_weight: float = Field(
         0.2,

@@ -240,6 +240,34 @@ def compute_density(
     return DensityResult(unique, inverse, radii, b, g, phi, stats)
 
 
+def _conductivity(dens: DensityResult, params: EigenParams):
+    """κ(x) of ``params.conductivity`` for :func:`volseg.fem.assemble` (None = 1) and its stats."""
+    if params.conductivity == "none":
+        return None, {}
+    from scipy.spatial import cKDTree
+
+    from .creases import crease_conductivity, outward_normals, solid_of_shell
+    from .segment import knn_graph
+
+    points = np.asarray(dens.points, dtype=np.float64)
+    solid = solid_of_shell(np.asarray(dens.phi) >= 1.0)
+    if solid is None:
+        log.warning("conductivity 'crease' skipped: Ω encloses nothing, so the normals cannot be oriented")
+        return None, {"conductivity": "none (the shell encloses nothing)"}
+    normals = outward_normals(points, dens.grid, solid)
+    kappa = crease_conductivity(points, normals, knn_graph(points, 8), params.crease_scale, params.crease_floor)
+    tree = cKDTree(points)
+
+    def at(xyz: np.ndarray) -> np.ndarray:  # inverse-distance weights of the 4 nearest points
+        dist, nb = tree.query(xyz, k=min(4, points.shape[0]))
+        dist, nb = dist.reshape(len(xyz), -1), nb.reshape(len(xyz), -1)
+        w = 1.0 / np.maximum(dist, 1e-12 * dens.grid.spacing)
+        return (kappa[nb] * w).sum(axis=1) / w.sum(axis=1)
+
+    stats = {"conductivity": "crease", "conductivity_points_below_half": float(np.mean(kappa < 0.5))}
+    return at, stats
+
+
 def compute_eigen(
     dens: DensityResult,
     params: EigenParams = EigenParams(),
@@ -260,7 +288,8 @@ def compute_eigen(
 
     t0 = time.perf_counter()
     progress(0.0, "assembly")
-    system = assemble(dens.phi, dens.grid, params)
+    conductivity, crease_stats = _conductivity(dens, params)
+    system = assemble(dens.phi, dens.grid, params, conductivity=conductivity)
     t1 = time.perf_counter()
     progress(0.3, "eigensolve")
     vals, vecs, info = solve_eigenpairs(
@@ -279,6 +308,7 @@ def compute_eigen(
         "seconds_eigensolve": t2 - t1,
         **system.stats,
         **info,
+        **crease_stats,
     }
     progress(1.0, "eigensolve done")
     log.info("eigen: %s", stats)

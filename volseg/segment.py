@@ -49,6 +49,7 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
+from .creases import crease_capacities, solid_normals, solid_of_shell
 from .errors import InputError, NumericalError
 from .params import SegmentationParams
 
@@ -1235,78 +1236,20 @@ def coherent_parts(
 # --------------------------------------------------------------------------- boundaries on creases
 
 
-def solid_of_shell(mask: np.ndarray) -> np.ndarray | None:
-    """The solid a closed shell Ω bounds: what the outside cannot reach, plus the inner half of the shell.
-
-    Parameters
-    ----------
-    mask : (nx, ny, nz) bool
-        Ω on the grid (a shell of a few spacings around the points).
-
-    Returns
-    -------
-    (nx, ny, nz) bool or None
-        Nodes not reachable from the grid's border without crossing Ω (a flood fill of the
-        complement, 6-neighbourhood), together with the nodes of Ω nearer to them than to
-        the outside; None when Ω encloses nothing (an open or leaky shell).
-    """
-    from scipy import ndimage
-
-    comp, _ = ndimage.label(~mask)
-    sides = [comp[0], comp[-1], comp[:, 0], comp[:, -1], comp[:, :, 0], comp[:, :, -1]]
-    border = np.unique(np.concatenate([side.ravel() for side in sides]))
-    outside = np.isin(comp, border[border > 0])
-    inside = ~mask & ~outside
-    if not inside.any():
-        return None
-    nearer_inside = ndimage.distance_transform_edt(~inside) < ndimage.distance_transform_edt(~outside)
-    return inside | (mask & nearer_inside)
-
-
-def outward_normals(points: np.ndarray, grid, solid: np.ndarray, k: int = 12) -> np.ndarray:
-    """Unit normals of the points (PCA of the k nearest neighbours), turned away from ``solid``.
-
-    The side is read from the gradient of the solid's indicator smoothed by a Gaussian of
-    one grid spacing, by central differences at the points (half a spacing each way).
-    """
-    from scipy import ndimage
-    from scipy.spatial import cKDTree
-
-    pts = np.asarray(points, dtype=np.float64)
-    kk = min(k + 1, pts.shape[0])
-    _, nb = cKDTree(pts).query(pts, k=kk)
-    nb = nb.reshape(pts.shape[0], kk)
-    centred = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
-    normals = vecs[:, :, 0]
-    smooth = ndimage.gaussian_filter(solid.astype(np.float64), 1.0)
-    ijk = (pts - np.asarray(grid.origin)) / grid.spacing
-    inward = np.empty_like(pts)
+def grid_graph(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edges ``(rows, cols)`` between 6-neighbouring nodes of ``mask``, nodes numbered in C order."""
+    index = np.full(mask.shape, -1, dtype=np.int64)
+    index[mask] = np.arange(int(np.count_nonzero(mask)))
+    rows, cols = [], []
     for a in range(3):
-        step = np.zeros(3)
-        step[a] = 0.5
-        hi = ndimage.map_coordinates(smooth, (ijk + step).T, order=1, mode="nearest")
-        lo = ndimage.map_coordinates(smooth, (ijk - step).T, order=1, mode="nearest")
-        inward[:, a] = hi - lo
-    return normals * np.where(np.einsum("ij,ij->i", normals, inward) > 0, -1.0, 1.0)[:, None]
-
-
-def crease_capacities(
-    points: np.ndarray, normals: np.ndarray, graph: tuple[np.ndarray, np.ndarray], convex_weight: float = 0.2
-) -> np.ndarray:
-    """Cost of cutting each edge of ``graph``: ``1 / (1 + d / mean d)``, low across concave creases.
-
-    ``d = η (1 − n_i·n_j)`` is the angular distance of Katz & Tal (2003) with η = 1 where
-    the edge crosses a concave crease (outward normals turning towards each other,
-    ``(n_j − n_i)·(p_j − p_i) < 0``) and ``convex_weight`` elsewhere.  Values in (0, 1]; 1 on
-    a plane.
-    """
-    rows, cols = graph
-    d = points[cols] - points[rows]
-    cos = np.clip(np.einsum("ij,ij->i", normals[rows], normals[cols]), -1.0, 1.0)
-    concave = np.einsum("ij,ij->i", normals[cols] - normals[rows], d) < 0
-    dist = np.where(concave, 1.0, float(convex_weight)) * (1.0 - cos)
-    return 1.0 / (1.0 + dist / max(float(dist.mean()), 1e-12))
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[a], hi[a] = slice(0, -1), slice(1, None)
+        i, j = index[tuple(lo)].ravel(), index[tuple(hi)].ravel()
+        both = (i >= 0) & (j >= 0)
+        rows.append(i[both])
+        cols.append(j[both])
+    return np.concatenate(rows), np.concatenate(cols)
 
 
 def _min_cut_side(
@@ -1353,9 +1296,9 @@ def refine_boundaries(
 ) -> tuple[np.ndarray, dict]:
     """Move every boundary between two labels to the cheapest cut near it (boundaries on creases).
 
-    For each pair (a, b) of adjacent labels, in increasing order: the *band* is the points
-    of a and b within ``hops`` graph edges of a point whose neighbour carries the other
-    label; the points of a (b) just outside the band are tied to the source (sink), and
+    For each pair (a, b) of adjacent labels, in increasing order: the *band* is the nodes
+    of a and b within ``hops`` graph edges of a node whose neighbour carries the other
+    label; the nodes of a (b) just outside the band are tied to the source (sink), and
     the band is relabelled by the minimum s–t cut with ``capacities`` as edge costs
     (``scipy.sparse.csgraph.maximum_flow``).  With :func:`crease_capacities` the cut runs
     along concave creases where the band holds one, otherwise along the shortest loop.
@@ -1366,8 +1309,8 @@ def refine_boundaries(
     ----------
     labels : (n,) int array
     graph : (rows, cols)
-        Edges of a neighbourhood graph of the n points (e.g. :func:`knn_graph`); used
-        undirected.
+        Edges of a graph on the n nodes (:func:`grid_graph` of Ω, or :func:`knn_graph` of
+        points); used undirected.
     capacities : (len(rows),) float
         Positive cost of cutting each edge.
     hops : int
@@ -1377,7 +1320,7 @@ def refine_boundaries(
     -------
     labels : (n,) int64
     info : dict
-        ``pairs`` (boundaries refined), ``moved_points`` (points whose label changed).
+        ``pairs`` (boundaries refined), ``moved`` (graph nodes whose label changed).
     """
     rows, cols = graph
     lab = np.asarray(labels, dtype=np.int64).copy()
@@ -1408,7 +1351,7 @@ def refine_boundaries(
         on_source = _min_cut_side(w[pair][:, pair].tocsr(), band, source, sink)
         lab[pair[np.flatnonzero(band)]] = np.where(on_source, x, y)
         done += 1
-    return lab, {"pairs": done, "moved_points": int(np.count_nonzero(lab != original))}
+    return lab, {"pairs": done, "moved": int(np.count_nonzero(lab != original))}
 
 
 # --------------------------------------------------------------------------- pipeline stage
@@ -1471,7 +1414,8 @@ class _StageContext:
         self.inverse = np.asarray(dens.inverse)
         self.k = int(eig.node_values.shape[1])
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._capacities: dict[tuple, np.ndarray | None] = {}
+        self._capacities: dict[float, np.ndarray | None] = {}
+        self._node_graph: tuple[np.ndarray, np.ndarray] | None = None
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
@@ -1485,15 +1429,22 @@ class _StageContext:
             self._graphs[knn] = knn_graph(self.points, knn)
         return self._graphs[knn]
 
-    def crease_capacities(self, knn: int, convex_weight: float) -> np.ndarray | None:
-        """:func:`crease_capacities` on the knn graph; None when Ω encloses no solid."""
-        key = (knn, float(convex_weight))
+    def node_graph(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`grid_graph` of Ω (C order of the nodes)."""
+        if self._node_graph is None:
+            self._node_graph = grid_graph(self.mask)
+        return self._node_graph
+
+    def crease_capacities(self, convex_weight: float) -> np.ndarray | None:
+        """:func:`crease_capacities` of the node graph, normals of the solid; None when Ω encloses none."""
+        key = float(convex_weight)
         if key not in self._capacities:
             if not hasattr(self, "_normals"):
                 solid = solid_of_shell(self.mask)
-                self._normals = None if solid is None else outward_normals(self.points, self.eig.grid, solid)
+                self._normals = None if solid is None else solid_normals(solid, self.mask)
+            coords = self.eig.grid.node_coordinates(np.flatnonzero(self.mask.ravel()))
             self._capacities[key] = None if self._normals is None else crease_capacities(
-                self.points, self._normals, self.graph(knn), convex_weight)
+                coords, self._normals, self.node_graph(), convex_weight)
         return self._capacities[key]
 
 
@@ -1507,23 +1458,20 @@ def _check_modes(modes: Sequence[int], k: int) -> None:
         )
 
 
-def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray, graph, min_points: int):
-    """Boundaries on creases (:func:`refine_boundaries`) and the clean-up again; labels and the stats entry."""
+def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray):
+    """Boundaries on creases (:func:`refine_boundaries`) on Ω's grid graph; renumbered labels, stats entry."""
     t0 = time.perf_counter()
-    info = {"enabled": bool(params.refine), "applied": False, "pairs": 0, "moved_points": 0,
+    info = {"enabled": bool(params.refine), "applied": False, "pairs": 0, "moved_nodes": 0,
             "hops": int(params.refine_hops)}
-    if not params.refine or np.unique(labels).size < 2:
+    if not params.refine or labels.max(initial=0) < 1:
         return labels, info
-    capacities = ctx.crease_capacities(params.cleanup_knn, params.refine_convex_weight)
+    capacities = ctx.crease_capacities(params.refine_convex_weight)
     if capacities is None:
         info["reason"] = "the shell encloses nothing (no inside to orient the normals)"
         return labels, info
-    refined, moved = refine_boundaries(labels, graph, capacities, params.refine_hops)
-    if params.cleanup and min_points > 1:  # a cut may leave a sliver behind
-        refined, again = coherent_parts(refined, graph, min_points)
-        moved["moved_points"] = int(np.count_nonzero(refined != labels))
-        moved["merged_pieces_after"] = again["merged_pieces"]
-    info.update(applied=True, **moved, seconds=time.perf_counter() - t0)
+    refined, moved = refine_boundaries(labels, ctx.node_graph(), capacities, params.refine_hops)
+    refined, _ = _renumber(refined)
+    info.update(applied=True, pairs=moved["pairs"], moved_nodes=moved["moved"], seconds=time.perf_counter() - t0)
     return refined, info
 
 
@@ -1542,6 +1490,7 @@ def _finish(
 
     t0 = time.perf_counter()
     sorted_labels, _ = _renumber(codes)
+    sorted_labels, refine = _refine(ctx, params, sorted_labels)
     node_labels = np.empty_like(sorted_labels)
     node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
     distinct = node_labels[ctx.nearest].astype(np.int64)
@@ -1555,9 +1504,7 @@ def _finish(
         cleanup = {"merged_pieces": 0, "merged_points": 0, "pieces": int(count), "rounds": 0, "min_points": 0}
     cleanup["enabled"] = bool(params.cleanup)
     cleanup["knn"] = int(params.cleanup_knn)
-    distinct, refine = _refine(ctx, params, distinct, graph, min_points)
-    count, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
-    cleanup["pieces"] = int(count)
+    _, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
     labels = distinct[ctx.inverse].astype(np.int32)
     t1 = time.perf_counter()
 

@@ -570,72 +570,21 @@ def test_isolated_nodes_and_tiny_components(dumbbell_shell):
 # --------------------------------------------------------------------------- boundaries on creases
 
 
-def test_crease_capacities_match_the_angular_distance():
-    """Plane edge 1; across a concave right angle 1/(1 + 1/d̄); across a convex one 1/(1 + η/d̄), d̄ the mean."""
-    e = 0.1
-    points = np.array([[e, 0, 0], [0, 0, e],      # concave corner: solid = {z < 0} ∪ {x < 0}
-                       [-e, 0, 0], [0, 0, -e],    # convex corner: solid = {z < 0} ∩ {x < 0}
-                       [1, 0, 0], [1 + e, 0, 0]])  # a plane
-    normals = np.array([[0, 0, 1], [1, 0, 0], [0, 0, 1], [1, 0, 0], [0, 0, 1], [0, 0, 1]], dtype=float)
-    graph = (np.array([0, 2, 4]), np.array([1, 3, 5]))
-    cap = S.crease_capacities(points, normals, graph, convex_weight=0.2)
-    mean = (1.0 + 0.2 + 0.0) / 3
-    np.testing.assert_allclose(cap, [1 / (1 + 1 / mean), 1 / (1 + 0.2 / mean), 1.0])
-    np.testing.assert_allclose(S.crease_capacities(points[:, [2, 1, 0]], normals[:, [2, 1, 0]], graph, 0.2), cap)
-
-
-def test_solid_of_a_closed_shell_and_none_for_an_open_one():
-    n = 41
-    x = (np.arange(n) - n // 2)[:, None, None]
-    y, z = x.transpose(1, 0, 2), x.transpose(2, 1, 0)
-    r = np.sqrt(x**2 + y**2 + z**2)
-    shell = np.abs(r - 12) <= 1.5  # a sphere of radius 12 spacings, 3 thick
-    solid = S.solid_of_shell(shell)
-    assert solid is not None
-    assert solid.sum() == pytest.approx(4 / 3 * np.pi * 12**3, rel=0.05)  # the inside and the shell's inner half
-    assert not solid[r > 13.6].any() and solid[r < 10].all()
-    open_shell = shell & (z < 8)  # a cap cut off: the outside floods in
-    assert S.solid_of_shell(open_shell) is None
-
-
-@pytest.fixture(scope="module")
-def two_balls_shell():
-    """Two unit balls at x = ±1.5 joined by a bar of radius 0.25: concave creases at |x| = √(1 − 0.25²) − … ."""
-    from volseg import shapes
-    from volseg.pipeline import compute_density
-
-    pts = shapes.balls_in_a_row(n=2400, count=2, seed=3)
-    dens = compute_density(pts)
-    grid = dens.grid
-    mask = np.asarray(dens.phi) >= 1.0
-    return pts, dens, grid, mask
-
-
-JUNCTION = 1.5 - np.sqrt(1 - 0.25**2)  # |x| where the bar meets a ball
-
-
-def test_outward_normals_point_away_from_the_balls(two_balls_shell):
-    pts, dens, grid, mask = two_balls_shell
-    solid = S.solid_of_shell(mask)
-    assert solid is not None
-    normals = S.outward_normals(pts, grid, solid)
-    on_ball = np.abs(pts[:, 0]) > 1.2  # away from the bar
-    centre = np.where(pts[:, 0:1] > 0, [[1.5, 0, 0]], [[-1.5, 0, 0]])
-    radial = (pts - centre) / np.linalg.norm(pts - centre, axis=1, keepdims=True)
-    cos = np.einsum("ij,ij->i", normals, radial)[on_ball]
-    assert np.mean(cos > 0.9) > 0.97
+JUNCTION = 1.5 - np.sqrt(1 - 0.25**2)  # |x| where the bar meets a ball (fixture two_balls_shell, conftest.py)
 
 
 def test_refine_moves_a_boundary_onto_the_concave_crease(two_balls_shell):
     pts, dens, grid, mask = two_balls_shell
-    solid = S.solid_of_shell(mask)
+    from volseg import creases as C
+
+    solid = C.solid_of_shell(mask)
     graph = S.knn_graph(pts, 8)
-    cap = S.crease_capacities(pts, S.outward_normals(pts, grid, solid), graph)
+    cap = C.crease_capacities(pts, C.outward_normals(pts, grid, solid), graph)
     start = (pts[:, 0] > -0.85).astype(np.int64)  # a cut through the left ball, 0.3 off its junction
     labels, info = S.refine_boundaries(start, graph, cap, hops=6)
     rows, cols = graph
     on_cut = np.unique(rows[labels[rows] != labels[cols]])
-    assert info["pairs"] == 1 and info["moved_points"] == int(np.count_nonzero(labels != start)) > 0
+    assert info["pairs"] == 1 and info["moved"] == int(np.count_nonzero(labels != start)) > 0
     assert np.abs(np.median(pts[on_cut, 0]) + JUNCTION) < 0.12  # the cut now runs round the left junction
     truth = (pts[:, 0] > -JUNCTION).astype(np.int64)
     assert np.mean(labels == truth) > 0.98 > np.mean(start == truth)
@@ -646,18 +595,30 @@ def test_refine_moves_a_boundary_onto_the_concave_crease(two_balls_shell):
 
 def test_refine_leaves_a_cut_on_the_crease_and_is_reported(two_balls_shell):
     pts, dens, grid, mask = two_balls_shell
-    solid = S.solid_of_shell(mask)
+    from volseg import creases as C
+
+    solid = C.solid_of_shell(mask)
     graph = S.knn_graph(pts, 8)
-    cap = S.crease_capacities(pts, S.outward_normals(pts, grid, solid), graph)
+    cap = C.crease_capacities(pts, C.outward_normals(pts, grid, solid), graph)
     at_crease = (pts[:, 0] > -JUNCTION).astype(np.int64)
     labels, info = S.refine_boundaries(at_crease, graph, cap, hops=6)
     assert np.mean(labels == at_crease) > 0.99
-    assert info["moved_points"] == int(np.count_nonzero(labels != at_crease))
+    assert info["moved"] == int(np.count_nonzero(labels != at_crease))
     # only touching labels (no band): nothing to do
     lone = np.zeros(pts.shape[0], dtype=np.int64)
     lone[int(np.argmax(pts[:, 0]))] = 1
     same, info = S.refine_boundaries(lone, graph, cap)
     assert info["pairs"] == 0 and np.array_equal(same, lone)
+
+
+def test_grid_graph_of_a_box_and_of_a_shell():
+    box = np.zeros((6, 7, 8), dtype=bool)
+    box[1:4, 1:5, 1:7] = True  # 3 × 4 × 6 nodes
+    rows, cols = S.grid_graph(box)
+    assert rows.size == 2 * 4 * 6 + 3 * 3 * 6 + 3 * 4 * 5
+    ijk = np.stack(np.nonzero(box), axis=1)  # the C order the graph numbers the nodes in
+    assert np.all(np.abs(ijk[rows] - ijk[cols]).sum(axis=1) == 1)
+    assert np.unique(np.concatenate([rows, cols])).size == box.sum()
 
 
 def test_segmentation_reports_the_refinement_and_can_switch_it_off(dumbbell_pipeline):
@@ -667,7 +628,12 @@ def test_segmentation_reports_the_refinement_and_can_switch_it_off(dumbbell_pipe
     on = compute_segmentation(dens, eig, SegmentationParams(regions=3))
     off = compute_segmentation(dens, eig, SegmentationParams(regions=3, refine=False))
     r_on, r_off = on.stats["refine"], off.stats["refine"]
-    assert r_on["enabled"] and r_on["applied"] and r_on["pairs"] >= 2 and r_on["hops"] == 6
-    assert not r_off["enabled"] and not r_off["applied"] and r_off["moved_points"] == 0
-    assert r_on["moved_points"] == int(np.count_nonzero(on.labels != off.labels))
-    assert np.array_equal(on.node_labels, off.node_labels)  # the solver's labels are untouched
+    assert r_on["enabled"] and r_on["applied"] and r_on["pairs"] >= 2 and r_on["hops"] == 4
+    assert not r_off["enabled"] and not r_off["applied"] and r_off["moved_nodes"] == 0
+    # the same regions (labels matched by overlap), r_on["moved_nodes"] nodes of Ω moved between them
+    match = {int(a): int(np.bincount(off.node_labels[on.node_labels == a]).argmax()) for a in np.unique(on.node_labels)}
+    assert sorted(match.values()) == [0, 1, 2]
+    relabelled = np.vectorize(match.get)(on.node_labels)
+    assert np.count_nonzero(relabelled != off.node_labels) == r_on["moved_nodes"] > 0
+    # the points follow their nearest node, as without the refinement
+    assert np.mean(np.vectorize(match.get)(on.labels) == off.labels) > 0.9

@@ -1,0 +1,146 @@
+"""Concave creases of the surface a point cloud samples: inside, outward normals, crease measures.
+
+The volumetric pipeline knows Ω, a shell a few grid spacings thick around the points, but not
+which side of it is the inside.  :func:`solid_of_shell` reads that from Ω itself (what the
+outside cannot reach), :func:`outward_normals` turns the points' PCA normals to point away
+from it, and the angular distance of Katz & Tal (2003) between neighbouring normals — large
+across a crease, larger across a concave one — gives
+
+* :func:`crease_capacities`: the cost of cutting each edge of a neighbourhood graph, low
+  across concave creases (the boundary refinement of :mod:`volseg.segment`, on the grid graph
+  of Ω with the normals of :func:`solid_normals`), and
+* :func:`crease_conductivity`: a conductivity per point, low on concave creases, that the
+  eigen stage can put into the stiffness (``EigenParams.conductivity = 'crease'``).
+
+References
+----------
+Katz, S. and Tal, A. (2003) Hierarchical mesh decomposition using fuzzy clustering and cuts.
+ACM Trans. Graph. 22(3), 954–961 (the angular distance η(1 − cos α), η small for convex).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def solid_of_shell(mask: np.ndarray) -> np.ndarray | None:
+    """The solid a closed shell Ω bounds: what the outside cannot reach, plus the inner half of the shell.
+
+    Parameters
+    ----------
+    mask : (nx, ny, nz) bool
+        Ω on the grid (a shell of a few spacings around the points).
+
+    Returns
+    -------
+    (nx, ny, nz) bool or None
+        Nodes not reachable from the grid's border without crossing Ω (a flood fill of the
+        complement, 6-neighbourhood), together with the nodes of Ω nearer to them than to
+        the outside; None when Ω encloses nothing (an open or leaky shell).
+    """
+    from scipy import ndimage
+
+    comp, _ = ndimage.label(~mask)
+    sides = [comp[0], comp[-1], comp[:, 0], comp[:, -1], comp[:, :, 0], comp[:, :, -1]]
+    border = np.unique(np.concatenate([side.ravel() for side in sides]))
+    outside = np.isin(comp, border[border > 0])
+    inside = ~mask & ~outside
+    if not inside.any():
+        return None
+    nearer_inside = ndimage.distance_transform_edt(~inside) < ndimage.distance_transform_edt(~outside)
+    return inside | (mask & nearer_inside)
+
+
+def outward_normals(points: np.ndarray, grid, solid: np.ndarray, k: int = 12) -> np.ndarray:
+    """Unit normals of the points (PCA of the k nearest neighbours), turned away from ``solid``.
+
+    The side is read from the gradient of the solid's indicator smoothed by a Gaussian of
+    one grid spacing, by central differences at the points (half a spacing each way).
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    kk = min(k + 1, pts.shape[0])
+    _, nb = cKDTree(pts).query(pts, k=kk)
+    nb = nb.reshape(pts.shape[0], kk)
+    centred = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+    normals = vecs[:, :, 0]
+    smooth = ndimage.gaussian_filter(solid.astype(np.float64), 1.0)
+    ijk = (pts - np.asarray(grid.origin)) / grid.spacing
+    inward = np.empty_like(pts)
+    for a in range(3):
+        step = np.zeros(3)
+        step[a] = 0.5
+        hi = ndimage.map_coordinates(smooth, (ijk + step).T, order=1, mode="nearest")
+        lo = ndimage.map_coordinates(smooth, (ijk - step).T, order=1, mode="nearest")
+        inward[:, a] = hi - lo
+    return normals * np.where(np.einsum("ij,ij->i", normals, inward) > 0, -1.0, 1.0)[:, None]
+
+
+def solid_normals(solid: np.ndarray, mask: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """Outward unit normals at the nodes of ``mask`` (C order): −∇(G_σ ∗ χ_solid) / ‖·‖.
+
+    The indicator of the solid smoothed by a Gaussian of ``sigma`` grid spacings is smooth
+    across Ω's thickness, so every node of the shell gets the normal of the nearby surface;
+    noise in the points reaches it only through Ω, which the density already smooths.
+    """
+    from scipy import ndimage
+
+    smooth = ndimage.gaussian_filter(solid.astype(np.float64), sigma)
+    g = np.stack([np.gradient(smooth, axis=a)[mask] for a in range(3)], axis=1)
+    return -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+
+def angular_distance(
+    points: np.ndarray, normals: np.ndarray, graph: tuple[np.ndarray, np.ndarray], convex_weight: float = 0.2
+) -> np.ndarray:
+    """``η (1 − n_i·n_j)`` per edge, η = 1 across a concave crease and ``convex_weight`` elsewhere.
+
+    An edge crosses a concave crease when the outward normals turn towards each other,
+    ``(n_j − n_i)·(p_j − p_i) < 0``; 0 on a plane, 1 across a concave right angle.
+    """
+    rows, cols = graph
+    d = points[cols] - points[rows]
+    cos = np.clip(np.einsum("ij,ij->i", normals[rows], normals[cols]), -1.0, 1.0)
+    concave = np.einsum("ij,ij->i", normals[cols] - normals[rows], d) < 0
+    return np.where(concave, 1.0, float(convex_weight)) * (1.0 - cos)
+
+
+def crease_capacities(
+    points: np.ndarray, normals: np.ndarray, graph: tuple[np.ndarray, np.ndarray], convex_weight: float = 0.2
+) -> np.ndarray:
+    """Cost of cutting each edge of ``graph``: ``1 / (1 + d / mean d)``, d the :func:`angular_distance`.
+
+    Values in (0, 1]: 1 on a plane, about 0.2 across a concave right angle on a smooth cloud.
+    """
+    dist = angular_distance(points, normals, graph, convex_weight)
+    return 1.0 / (1.0 + dist / max(float(dist.mean()), 1e-12))
+
+
+def crease_conductivity(
+    points: np.ndarray,
+    normals: np.ndarray,
+    graph: tuple[np.ndarray, np.ndarray],
+    scale: float = 0.05,
+    floor: float = 0.02,
+    convex_weight: float = 0.2,
+) -> np.ndarray:
+    """Conductivity per point, ``max(floor, 1 / (1 + d_max / scale))``, low on concave creases.
+
+    ``d_max`` is the largest :func:`angular_distance` of the point's edges.  Unlike
+    :func:`crease_capacities` it is not relative to the cloud's mean, so a crease of a given
+    angle conducts alike on every shape: with the defaults a concave right angle gives
+    0.048, a concave 30° crease 0.28, a plane 1.
+    """
+    rows, cols = graph
+    dist = angular_distance(points, normals, graph, convex_weight)
+    d_max = np.zeros(points.shape[0])
+    np.maximum.at(d_max, rows, dist)
+    np.maximum.at(d_max, cols, dist)
+    return np.maximum(1.0 / (1.0 + d_max / float(scale)), float(floor))
