@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import os
 import time
 from functools import lru_cache
 from typing import Callable
@@ -68,9 +69,31 @@ def _pardiso_library():
         found = sorted(glob.glob(os.path.join(sys.prefix, "lib", "libmkl_rt.so*")), key=len)
         if found:
             os.environ["PYPARDISO_MKL_RT"] = found[0]
+    _reproducible_mkl(os.environ.get("PYPARDISO_MKL_RT"))
     import pypardiso
 
     return pypardiso.PyPardisoSolver(mtype=PardisoSolver._MTYPE)
+
+
+def _reproducible_mkl(path: str | None) -> None:
+    """MKL's conditional numerical reproducibility (``MKL_CBWR_Set(MKL_CBWR_AUTO)``), before any MKL call.
+
+    With several threads PARDISO's solves were not bitwise repeatable (2 of 30 right-hand
+    sides differed), ARPACK turned that into eigenvectors differing at 1e-13, and near-ties in
+    the hierarchy of splits into segmentations that moved between runs of the benchmark (up
+    to 0.005 on its averages).  Costs no measurable time (``benchmarks/bench_eigen.py``).
+    """
+    if not path or os.environ.get("MKL_CBWR"):  # MKL reads a user's MKL_CBWR itself
+        return
+    try:
+        cbwr_set = ctypes.CDLL(path).MKL_CBWR_Set  # the C interface (mkl_cbwr_set is Fortran's)
+    except (OSError, AttributeError) as exc:
+        log.warning("MKL reproducible mode not set (%s)", exc)
+        return
+    cbwr_set.argtypes, cbwr_set.restype = [ctypes.c_int], ctypes.c_int
+    status = cbwr_set(2)  # MKL_CBWR_AUTO
+    if status != 0:
+        log.warning("MKL refused reproducible mode (MKL_CBWR_Set returned %d)", status)
 
 
 class PardisoSolver:
@@ -273,6 +296,12 @@ def _lobpcg_deflated(stiffness, mass, k, precondition, tol, progress, max_iter=2
     return np.concatenate([[0.0], vals]), np.concatenate([const, vecs], axis=1), iterations
 
 
+def _start_vector(n: int) -> np.ndarray:
+    """ARPACK's start vector, the same on every call (ARPACK's own comes from a generator whose
+    state depends on the calls made before in the process)."""
+    return np.random.default_rng(0).standard_normal(n)
+
+
 def solve_eigenpairs(
     stiffness: sp.csr_matrix,
     mass: sp.csr_matrix,
@@ -336,7 +365,8 @@ def _solve_with(solver, stiffness, mass, params, k, progress):
             vals, vecs, iterations = _lobpcg_deflated(stiffness, mass, k, factor.solve, params.tol, progress)
         else:
             op = sla.LinearOperator((n, n), matvec=factor.solve, dtype=np.float64)
-            vals, vecs = sla.eigsh(stiffness, k=k, M=mass, sigma=-shift, which="LM", OPinv=op, tol=params.tol)
+            vals, vecs = sla.eigsh(stiffness, k=k, M=mass, sigma=-shift, which="LM", OPinv=op, tol=params.tol,
+                                   v0=_start_vector(n))
     elif solver == "lobpcg-amg":
         import pyamg
 
@@ -352,7 +382,8 @@ def _solve_with(solver, stiffness, mass, params, k, progress):
         vals, vecs, iterations = _lobpcg_deflated(stiffness, mass, k, precondition, params.tol, progress, 500)
     elif solver == "scipy":
         t1 = time.perf_counter()
-        vals, vecs = sla.eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=-shift, which="LM", tol=params.tol * 1e-2)
+        vals, vecs = sla.eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=-shift, which="LM", tol=params.tol * 1e-2,
+                               v0=_start_vector(n))
     else:  # pragma: no cover - validated by the params model
         raise ValueError(solver)
     t2 = time.perf_counter()

@@ -79,7 +79,9 @@ def surface_eigenpairs(stiffness: sp.spmatrix, mass: sp.spmatrix, k: int) -> tup
         raise NumericalError("the surface Laplacian has points without mass (isolated or degenerate points)")
     scale = float(np.mean(stiffness.diagonal()) / np.mean(diag_m))
     shift = -1e-6 * scale
-    vals, vecs = eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=shift, which="LM")
+    # a fixed start vector: ARPACK's own depends on the calls made before in the process
+    v0 = np.random.default_rng(0).standard_normal(n)
+    vals, vecs = eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=shift, which="LM", v0=v0)
     order = np.argsort(vals)
     vals, vecs = vals[order], vecs[:, order]
     vals = np.where(np.abs(vals) < 1e-9 * scale, 0.0, vals)

@@ -319,3 +319,18 @@ def test_a_cloud_of_two_parts_has_two_zero_modes_and_passes_the_residual_check()
     ind = np.column_stack([first, ~first]).astype(float)
     coef, *_ = np.linalg.lstsq(ind, z, rcond=None)
     assert np.abs(ind @ coef - z).max() < 1e-6 * np.abs(z).max()
+
+
+def test_the_eigen_stage_is_bitwise_repeatable():
+    """Same Ω, same eigenpairs to the last bit (MKL's reproducible mode, a fixed ARPACK start).
+
+    Without them PARDISO's multi-threaded solves and ARPACK's own start vector made every run
+    differ at 1e-13 on this 17k-unknown problem, which moved segmentations between runs.
+    """
+    pytest.importorskip("pypardiso")
+    dens = compute_density(shapes.balls_in_a_row(n=6000, count=3, seed=1))
+    params = EigenParams(k=10, solver="arpack-pardiso")
+    first, second = compute_eigen(dens, params), compute_eigen(dens, params)
+    assert first.stats["unknowns"] > 15000  # large enough for MKL to use its threads
+    assert np.array_equal(first.eigenvalues, second.eigenvalues)
+    assert np.array_equal(first.node_values, second.node_values)
