@@ -455,6 +455,7 @@ def _job_view(rec: JobRecord) -> dict:
     if rec.status == "succeeded":
         links["labels"] = f"{base}/labels"
         links["labels_ply"] = f"{base}/labels.ply"
+        links["segmentation"] = f"{base}/segmentation"
     return {
         "id": rec.id,
         "status": rec.status,
@@ -877,6 +878,32 @@ def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json"
         media_type=media,
         headers={"Content-Disposition": f'attachment; filename="labels-{job_id}.{format}"'},
     )
+
+
+@router.get(
+    "/v1/jobs/{job_id}/segmentation",
+    operation_id="get_segmentation",
+    response_model=S.Segmentation,
+    tags=["results"],
+    summary="Regions, modes and what the clean-up and the crease refinement did",
+    responses=_problems(404, 409, 422, 503),
+)
+def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
+    rec = _job_or_404(svc, job_id, client_of(request))
+    _require(rec, "regions")
+    meta = _load(svc, "segmentation", rec.keys["segmentation"], []).meta
+    stats = meta["stats"]
+    return {
+        "regions": [{k: r[k] for k in ("label", "points", "nodes", "parts")} for r in meta["regions"]],
+        "modes": meta["modes"],
+        "algorithm": stats["algorithm"],
+        "iterations": meta["iterations"],
+        "stop_reason": meta["stop_reason"],
+        "parts": stats["parts"],
+        "cleanup": stats["cleanup"],
+        "refine": stats.get("refine", {"enabled": False, "applied": False}),
+        "seconds": stats["seconds"],
+    }
 
 
 def _download_stem(svc: Services, rec: JobRecord) -> str:

@@ -172,6 +172,27 @@ class Labels(BaseModel):
     labels: list[int] = Field(description="Region of every input point, in input order; 0 is the largest region.")
 
 
+class Region(BaseModel):
+    label: int = Field(ge=0, description="The region's label (0 = most nodes of Ω).")
+    points: int = Field(ge=0, description="Input points with this label.")
+    nodes: int = Field(ge=0, description="Grid nodes of Ω in the region.")
+    parts: int = Field(ge=0, description="Connected pieces of the label on the points' k-nearest-neighbour graph.")
+
+
+class Segmentation(BaseModel):
+    regions: list[Region]
+    modes: list[int] = Field(description="Eigenfunctions used (1-based over the non-constant ones).")
+    algorithm: str = Field(description="'paper' (Algorithm 1 or 2) or 'recursive' (recursive splits).")
+    iterations: int = Field(ge=0)
+    stop_reason: str = Field(description="'tol', 'stable_labels', 'max_iter', 'regions', 'auto' or 'no_split'.")
+    parts: int = Field(ge=0, description="Coherent parts on the points after the clean-up.")
+    cleanup: dict = Field(description="The coherent-parts clean-up: enabled, merged_pieces, merged_points, "
+                          "min_points, knn, … (docs/method.md §7).")
+    refine: dict = Field(description="Boundaries on creases: enabled, applied (false with a reason when Ω "
+                         "encloses nothing), pairs, moved_nodes, hops (docs/method.md §7).")
+    seconds: float = Field(ge=0, description="Time of the segmentation stage.")
+
+
 class Eigenvalues(BaseModel):
     eigenvalues: list[float] = Field(description="λ0 ≤ λ1 ≤ …; λ0 ≈ 0 is the constant mode (mode 0).")
     tangential_fraction: list[float | None] = Field(

@@ -67,6 +67,27 @@ def test_first_job_segments_the_dumbbell(client, dumbbell, first_job):
     assert agreement >= 0.95, agreement
 
 
+def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
+    """GET /v1/jobs/{id}/segmentation: regions with the point counts of the labels, clean-up and refinement."""
+    _, pts = dumbbell
+    job = first_job["job"]
+    assert job["links"]["segmentation"] == f"/v1/jobs/{job['id']}/segmentation"
+    r = client.get(job["links"]["segmentation"])
+    assert r.status_code == 200, r.text
+    seg = r.json()
+    labels = np.array(client.get(f"/v1/jobs/{job['id']}/labels").json()["labels"])
+    counts = np.bincount(labels)
+    assert [g["label"] for g in seg["regions"]] == list(range(counts.size))
+    assert [g["points"] for g in seg["regions"]] == counts.tolist()
+    assert sum(g["nodes"] for g in seg["regions"]) > len(pts) // 2  # Ω has nodes around every point
+    assert seg["parts"] == sum(g["parts"] for g in seg["regions"]) >= counts.size
+    assert seg["modes"] == [1] and seg["algorithm"] == "paper" and seg["iterations"] > 0
+    assert seg["cleanup"]["enabled"] is True and seg["cleanup"]["min_points"] == int(np.ceil(0.01 * len(pts)))
+    refine = seg["refine"]  # the dumbbell's shell is closed: its boundary was refined
+    assert refine["enabled"] and refine["applied"] and refine["pairs"] == 1 and refine["hops"] == 4
+    assert refine["moved_nodes"] >= 0 and seg["seconds"] > 0
+
+
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):
     spec = dict(live.SMALL_SPEC, segmentation={"regions": 2, "modes": [1, 2]})
     t0 = time.perf_counter()
