@@ -62,7 +62,6 @@ def _pardiso_library():
     ``sys.prefix/lib``, so we look there first and hand it over in ``PYPARDISO_MKL_RT``.
     """
     import glob
-    import os
     import sys
 
     if "PYPARDISO_MKL_RT" not in os.environ:

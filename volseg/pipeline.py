@@ -248,6 +248,7 @@ def _conductivity(dens: DensityResult, params: EigenParams):
 
     from .creases import crease_conductivity, outward_normals, solid_of_shell
     from .segment import knn_graph
+    from .surface import inverse_distance_weights
 
     points = np.asarray(dens.points, dtype=np.float64)
     solid = solid_of_shell(np.asarray(dens.phi) >= 1.0)
@@ -259,10 +260,8 @@ def _conductivity(dens: DensityResult, params: EigenParams):
     tree = cKDTree(points)
 
     def at(xyz: np.ndarray) -> np.ndarray:  # inverse-distance weights of the 4 nearest points
-        dist, nb = tree.query(xyz, k=min(4, points.shape[0]))
-        dist, nb = dist.reshape(len(xyz), -1), nb.reshape(len(xyz), -1)
-        w = 1.0 / np.maximum(dist, 1e-12 * dens.grid.spacing)
-        return (kappa[nb] * w).sum(axis=1) / w.sum(axis=1)
+        nb, w = inverse_distance_weights(tree, xyz, dens.grid.spacing)
+        return (kappa[nb] * w).sum(axis=1)
 
     stats = {"conductivity": "crease", "conductivity_points_below_half": float(np.mean(kappa < 0.5))}
     return at, stats

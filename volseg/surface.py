@@ -31,6 +31,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
+from .eigen import _start_vector
 from .errors import NumericalError
 from .params import EigenParams
 
@@ -42,6 +43,23 @@ __all__ = ["surface_laplacian", "surface_eigenpairs", "compute_surface_eigen"]
 _NODE_NEIGHBOURS = 4
 
 Progress = Callable[[float, str], None]
+
+
+def inverse_distance_weights(
+    tree: cKDTree, queries: np.ndarray, spacing: float, k: int = _NODE_NEIGHBOURS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(m, k)`` of the k nearest points of each query and their weights 1/d, normalised.
+
+    Distances are floored at 1e-12 ``spacing`` (a query on a point takes that point's value).
+    The surface baseline extends its eigenfunctions to the nodes of Ω with it, and the crease
+    conductivity (:mod:`volseg.pipeline`) goes from the points to the Gauss points with it.
+    """
+    kk = min(k, tree.n)
+    dist, idx = tree.query(queries, k=kk)
+    dist, idx = dist.reshape(len(queries), kk), idx.reshape(len(queries), kk)
+    w = 1.0 / np.maximum(dist, 1e-12 * spacing)
+    w /= w.sum(axis=1, keepdims=True)
+    return idx, w
 
 
 def surface_laplacian(points: np.ndarray, n_neighbors: int = 30) -> tuple[sp.csr_matrix, sp.csr_matrix]:
@@ -79,9 +97,7 @@ def surface_eigenpairs(stiffness: sp.spmatrix, mass: sp.spmatrix, k: int) -> tup
         raise NumericalError("the surface Laplacian has points without mass (isolated or degenerate points)")
     scale = float(np.mean(stiffness.diagonal()) / np.mean(diag_m))
     shift = -1e-6 * scale
-    # a fixed start vector: ARPACK's own depends on the calls made before in the process
-    v0 = np.random.default_rng(0).standard_normal(n)
-    vals, vecs = eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=shift, which="LM", v0=v0)
+    vals, vecs = eigsh(stiffness.tocsc(), k=k, M=mass.tocsc(), sigma=shift, which="LM", v0=_start_vector(n))
     order = np.argsort(vals)
     vals, vecs = vals[order], vecs[:, order]
     vals = np.where(np.abs(vals) < 1e-9 * scale, 0.0, vals)
@@ -121,11 +137,7 @@ def compute_surface_eigen(dens, params: EigenParams = EigenParams(method="surfac
     if omega_index.size == 0:
         raise NumericalError("Ω has no grid nodes: nothing to carry the surface eigenfunctions")
     nodes = dens.grid.node_coordinates(omega_index)
-    nn = min(_NODE_NEIGHBOURS, points.shape[0])
-    dist, idx = cKDTree(points).query(nodes, k=nn)
-    dist, idx = dist.reshape(len(nodes), nn), idx.reshape(len(nodes), nn)
-    w = 1.0 / np.maximum(dist, 1e-12 * dens.grid.spacing)
-    w /= w.sum(axis=1, keepdims=True)
+    idx, w = inverse_distance_weights(cKDTree(points), nodes, dens.grid.spacing)
     node_values = np.einsum("nj,njk->nk", w, vecs[idx])
     t3 = time.perf_counter()
     stats = {
