@@ -44,6 +44,7 @@ import itertools
 import logging
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable, Sequence
 
 import numpy as np
@@ -459,18 +460,12 @@ def _kmeans(feats: np.ndarray, k: int, seed: int = 0, iters: int = 100) -> np.nd
 
 
 def _face_adjacency(mask: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
-    """(k, k) number of grid edges inside Ω joining label i and label j."""
-    full = np.full(mask.shape, -1, dtype=np.int64)
-    full[mask] = labels
+    """(k, k) number of grid edges inside Ω joining label i and label j (labels in C order of Ω)."""
+    rows, cols = grid_graph(mask)
+    x, y = labels[rows], labels[cols]
+    ok = x != y
     adj = np.zeros((k, k), dtype=np.int64)
-    for a in range(3):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[a] = slice(0, -1)
-        hi[a] = slice(1, None)
-        x, y = full[tuple(lo)].ravel(), full[tuple(hi)].ravel()
-        ok = (x >= 0) & (y >= 0) & (x != y)
-        np.add.at(adj, (x[ok], y[ok]), 1)
+    np.add.at(adj, (x[ok], y[ok]), 1)
     return adj + adj.T
 
 
@@ -1415,7 +1410,6 @@ class _StageContext:
         self.k = int(eig.node_values.shape[1])
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._capacities: dict[float, np.ndarray | None] = {}
-        self._node_graph: tuple[np.ndarray, np.ndarray] | None = None
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
@@ -1429,22 +1423,24 @@ class _StageContext:
             self._graphs[knn] = knn_graph(self.points, knn)
         return self._graphs[knn]
 
+    @cached_property
     def node_graph(self) -> tuple[np.ndarray, np.ndarray]:
         """:func:`grid_graph` of Ω (C order of the nodes)."""
-        if self._node_graph is None:
-            self._node_graph = grid_graph(self.mask)
-        return self._node_graph
+        return grid_graph(self.mask)
+
+    @cached_property
+    def normals(self) -> np.ndarray | None:
+        """:func:`solid_normals` at the nodes of Ω (C order); None when Ω encloses no solid."""
+        solid = solid_of_shell(self.mask)
+        return None if solid is None else solid_normals(solid, self.mask)
 
     def crease_capacities(self, convex_weight: float) -> np.ndarray | None:
         """:func:`crease_capacities` of the node graph, normals of the solid; None when Ω encloses none."""
         key = float(convex_weight)
         if key not in self._capacities:
-            if not hasattr(self, "_normals"):
-                solid = solid_of_shell(self.mask)
-                self._normals = None if solid is None else solid_normals(solid, self.mask)
             coords = self.eig.grid.node_coordinates(np.flatnonzero(self.mask.ravel()))
-            self._capacities[key] = None if self._normals is None else crease_capacities(
-                coords, self._normals, self.node_graph(), convex_weight)
+            self._capacities[key] = None if self.normals is None else crease_capacities(
+                coords, self.normals, self.node_graph, convex_weight)
         return self._capacities[key]
 
 
@@ -1469,7 +1465,7 @@ def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray
     if capacities is None:
         info["reason"] = "the shell encloses nothing (no inside to orient the normals)"
         return labels, info
-    refined, moved = refine_boundaries(labels, ctx.node_graph(), capacities, params.refine_hops)
+    refined, moved = refine_boundaries(labels, ctx.node_graph, capacities, params.refine_hops)
     refined, _ = _renumber(refined)
     info.update(applied=True, pairs=moved["pairs"], moved_nodes=moved["moved"], seconds=time.perf_counter() - t0)
     return refined, info
