@@ -18,8 +18,9 @@ stay as they are).
   neighbour graph with :func:`volseg.creases.crease_capacities` of normals X: ``pcaK`` (PCA of K
   neighbours, :func:`volseg.creases.outward_normals`) or ``gradS`` (the solid's gradient, σ = S
   spacings), then the clean-up again.
-* ``node min-cut h`` — the same on the grid graph of Ω with :func:`volseg.creases.solid_normals`,
-  before the labels go to the points: what the library does (``refine=True``, h = ``refine_hops``).
+* ``node min-cut h`` — the library's own refinement (``refine=True``, ``refine_hops`` = h): the
+  same cut on the grid graph of Ω with :func:`volseg.creases.solid_normals`, before the labels go
+  to the points.
 
 Prints the 38-model averages of the five PSB metrics per variant (lower is better) and the
 mean K.  The figures are in docs/method.md §7 and docs/evaluation.md.
@@ -46,16 +47,9 @@ from volseg.evaluate import (
     noisy_points,
     score_segmentation,
 )
-from volseg.creases import crease_capacities, outward_normals, solid_normals, solid_of_shell
+from volseg.creases import crease_capacities, outward_normals, solid_of_shell
 from volseg.metrics import MeshMetricsContext
-from volseg.segment import (
-    _StageContext,
-    coherent_parts,
-    grid_graph,
-    knn_graph,
-    refine_boundaries,
-    segment_eigenfunctions_many,
-)
+from volseg.segment import _StageContext, coherent_parts, knn_graph, refine_boundaries, segment_eigenfunctions_many
 
 log = logging.getLogger("bench_concavity")
 METRICS = ("CD", "HD", "RI_error", "GCE_facecount", "LCE_facecount")
@@ -111,18 +105,6 @@ def _normals(points, grid, solid, kind: str) -> np.ndarray:
     return gradient_normals(points, grid, solid, float(kind[4:]))
 
 
-def node_refined_labels(ctx, node_labels, solid, hops, eta):
-    """The library's refinement (grid graph of Ω, normals of the solid) on the solver's node labels, then to points."""
-    n = int(ctx.mask.sum())
-    coords = ctx.eig.grid.node_coordinates(np.flatnonzero(ctx.mask.ravel()))
-    graph = grid_graph(ctx.mask)
-    capacity = crease_capacities(coords, solid_normals(solid, ctx.mask), graph, eta)
-    refined, _ = refine_boundaries(np.asarray(node_labels, dtype=np.int64)[ctx.order], graph, capacity, hops)
-    eig_to_c = np.empty(n, dtype=np.int64)
-    eig_to_c[ctx.order] = np.arange(n)  # ctx.order: C order -> eig order
-    return refined[eig_to_c[ctx.nearest]]
-
-
 def _one(task) -> dict:
     psb, model_id, cache_dir, a = task
     model = load_models(psb, [model_id])[0]
@@ -130,8 +112,7 @@ def _one(task) -> dict:
     points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
     dens, eig, _ = _stages(points, config, StageCache(cache_dir))
     params = config.segmentation.model_copy(update={"refine": False})
-    result = segment_eigenfunctions_many(dens, eig, params, ["auto"])[0]
-    base = result.labels.astype(np.int64)
+    base = segment_eigenfunctions_many(dens, eig, params, ["auto"])[0].labels.astype(np.int64)
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
 
@@ -155,13 +136,9 @@ def _one(task) -> dict:
             if capacity is not None:  # as volseg.segment._refine: the cut, then the clean-up again
                 labels, _ = coherent_parts(refine_boundaries(base, graph, capacity, h)[0], graph, min_points)
             out[f"min-cut h={h}, normals {kind}"] = score(labels)
-    ctx = _StageContext(dens, eig)
-    for h in a.node_hops:
-        labels = base
-        if solid is not None:
-            labels = node_refined_labels(ctx, result.node_labels, solid, h, a.eta)[dens.inverse]
-            labels, _ = coherent_parts(labels, graph, min_points)
-        out[f"node min-cut h={h}"] = score(labels)
+    for h in a.node_hops:  # the library's own refinement (refine=True) with band h
+        grid_params = config.segmentation.model_copy(update={"refine_hops": h, "refine_convex_weight": a.eta})
+        out[f"node min-cut h={h}"] = score(segment_eigenfunctions_many(dens, eig, grid_params, ["auto"])[0].labels)
     log.info("model %s done", model_id)
     return out
 
