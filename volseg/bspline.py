@@ -47,6 +47,12 @@ NODE_STENCIL = np.array([1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0])
 
 
 @lru_cache(maxsize=8)
+def gauss_rule(n_gauss: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre points and weights on [0, 1] (the weights sum to 1)."""
+    x, w = np.polynomial.legendre.leggauss(n_gauss)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
 def cell_tables(n_gauss: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gauss rule on the unit cell and the 64 local B-splines at its points.
 
@@ -59,9 +65,7 @@ def cell_tables(n_gauss: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     gradients : (3, 64, Q) float64
         Derivatives in local coordinates (divide by h for physical ones).
     """
-    x, w = np.polynomial.legendre.leggauss(n_gauss)
-    s = 0.5 * (x + 1.0)
-    w = 0.5 * w
+    s, w = gauss_rule(n_gauss)
     b = segments(s)  # (4, g)
     db = segment_derivatives(s)
     weights = np.einsum("i,j,k->ijk", w, w, w).ravel()

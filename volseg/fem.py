@@ -61,7 +61,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
 
-from .bspline import NODE_STENCIL, cell_tables, local_offsets, point_tables
+from .bspline import NODE_STENCIL, cell_tables, gauss_rule, local_offsets, point_tables
 from .errors import NumericalError
 from .grid import Grid
 from .params import EigenParams
@@ -108,8 +108,7 @@ class QuadratureData:
 
     def gauss_points(self, grid: Grid, n_gauss: int) -> np.ndarray:
         """(c, Q, 3) coordinates of the Gauss points (cell = [node, node + 1] per axis)."""
-        x, _ = np.polynomial.legendre.leggauss(n_gauss)
-        s = 0.5 * (x + 1.0)
+        s, _ = gauss_rule(n_gauss)
         local = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)  # C order, as cell_tables
         ijk = np.stack(np.unravel_index(self.cells, grid.shape), axis=1)
         return np.asarray(grid.origin) + grid.spacing * (ijk[:, None, :] + local[None, :, :])

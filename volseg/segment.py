@@ -1323,14 +1323,14 @@ def refine_boundaries(
     n = lab.size
     w = sp.coo_matrix((np.asarray(capacities, dtype=np.float64), (rows, cols)), shape=(n, n)).tocsr()
     w = (w + w.T).tocsr()  # a knn graph is not symmetric; an edge found from both ends counts twice
-    adjacency = (w > 0).astype(np.int32)
     a, b = lab[rows], lab[cols]
     cut = a != b
     pairs = sorted(set(zip(np.minimum(a[cut], b[cut]).tolist(), np.maximum(a[cut], b[cut]).tolist())))
     done = 0
     for x, y in pairs:
         pair = np.flatnonzero((lab == x) | (lab == y))
-        sub = adjacency[pair][:, pair].tocsr()
+        weights = w[pair][:, pair].tocsr()
+        sub = (weights > 0).astype(np.int32)
         side = lab[pair]
         e = sub.tocoo()
         band = np.zeros(pair.size, dtype=bool)
@@ -1343,7 +1343,7 @@ def refine_boundaries(
         source, sink = ring & (side == x), ring & (side == y)
         if not source.any() or not sink.any():  # one label lies wholly in the band: leave it
             continue
-        on_source = _min_cut_side(w[pair][:, pair].tocsr(), band, source, sink)
+        on_source = _min_cut_side(weights, band, source, sink)
         lab[pair[np.flatnonzero(band)]] = np.where(on_source, x, y)
         done += 1
     return lab, {"pairs": done, "moved": int(np.count_nonzero(lab != original))}
