@@ -885,7 +885,7 @@ def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json"
     operation_id="get_segmentation",
     response_model=S.Segmentation,
     tags=["results"],
-    summary="Regions, modes and what the clean-up and the crease refinement did",
+    summary="Regions, modes and what the clean-up, the crease refinement and the thickness channel did",
     responses=_problems(404, 409, 422, 503),
 )
 def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
@@ -902,6 +902,7 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
         "parts": stats["parts"],
         "cleanup": stats["cleanup"],
         "refine": stats.get("refine", {"enabled": False, "applied": False}),
+        "thickness": stats.get("thickness", {"enabled": False, "applied": False}),
         "seconds": stats["seconds"],
     }
 

@@ -111,6 +111,9 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> Non
                    help="leave the boundaries where the solver put them (no move onto concave creases)")
     g.add_argument("--refine-hops", type=int, default=s.refine_hops,
                    help="boundaries on creases: how far (grid spacings) a boundary may move")
+    g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
+                   help="recursive splits: weight of the shape-diameter channel appended to the eigenfunctions "
+                        "(0 = eigenfunctions only)")
     g.add_argument("--mu", type=float, default=s.mu, help="split-Bregman penalty μ")
     g.add_argument("--seg-tol", type=float, default=s.tol, help="ε0: stop when ‖ψⁿ⁺¹−ψⁿ‖/√n ≤ this")
     g.add_argument("--max-iter", type=int, default=s.max_iter, help="N0: at most this many iterations")
@@ -150,6 +153,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               refine=not a.no_refine, refine_hops=a.refine_hops,
+                              thickness_weight=a.thickness_weight,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
 
@@ -308,8 +312,14 @@ def cmd_segment(a) -> int:
         coherent += f"; {rf.get('moved_nodes', 0)} nodes moved onto creases across {n_b} boundar{'y' if n_b == 1 else 'ies'}"
     elif rf.get("enabled"):
         coherent += f"; boundaries not refined: {rf.get('reason', 'one region')}"
+    th = seg.stats.get("thickness", {})
+    features = f"modes {seg.modes}"
+    if th.get("applied"):
+        features += f" + thickness (weight {th['weight']:g}, median diameter {th['median_diameter']:.3g})"
+    elif th.get("enabled") and th.get("reason"):
+        features += f" (no thickness: {th['reason']})"
     print(
-        f"{len(seg.regions)} regions ({sizes} points) in {coherent} from modes {seg.modes}; {seg.iterations} iterations "
+        f"{len(seg.regions)} regions ({sizes} points) in {coherent} from {features}; {seg.iterations} iterations "
         f"({seg.stop_reason}); seconds: read {t_read:.2f}, density {dens.stats.get('seconds_radii', 0) + dens.stats.get('seconds_density', 0):.2f}, "
         f"eigensolve {es.get('seconds_assembly', 0) + es.get('seconds_eigensolve', 0):.2f}"
         f"{' (reused)' if a.eigen_dir else ''}, segmentation {seg.stats.get('seconds', 0):.2f}"

@@ -474,6 +474,7 @@ def evaluate_model(
             "modes": res.modes,
             "cleanup": res.stats["cleanup"],
             "refine": res.stats["refine"],
+            "thickness": res.stats.get("thickness"),
         }
     if "by-segmentation" in config.protocols:
         rows, per_seg = [], []

@@ -264,6 +264,19 @@ class SegmentationParams(_Model):
         "'eigenvalue' = mode j times √(λ1/λj) (F is then the commute-time embedding and the coarse modes "
         "dominate), 'none' = all equal.  Algorithms 1 and 2 always weigh the modes equally (the paper).",
     )
+    thickness_weight: float = Field(
+        2.0,
+        ge=0,
+        le=100,
+        description="Recursive splits: weight of the thickness channel appended to F — the standardised "
+        "logarithm of the shape diameter (the median chord of the solid Ω's closed shell bounds along a cone "
+        "of inward rays, smoothed on the grid graph), so that cuts go where the thickness changes and a body "
+        "of one thickness stays whole.  0 = eigenfunctions only; skipped when the shell encloses nothing.  "
+        "See docs/method.md §6.",
+    )
+    thickness_smoothing: int = Field(
+        10, ge=0, le=500, description="Rounds of neighbour averaging of the log shape diameter on Ω's grid graph."
+    )
     cleanup: bool = Field(
         True,
         description="Coherent parts: on the k-nearest-neighbour graph of the points, every connected "
@@ -276,6 +289,12 @@ class SegmentationParams(_Model):
         ge=0,
         lt=0.5,
         description="Size below which a connected piece of a label is merged (fraction of the points).",
+    )
+    cleanup_scope: Literal["islands", "all"] = Field(
+        "islands",
+        description="Which small pieces the clean-up merges: 'islands' — only the stray pieces of a label, "
+        "never its largest piece, so a small region that is one coherent part (a finger, a table leg) "
+        "stays; 'all' — every piece below the size, whole small regions included.",
     )
     cleanup_knn: int = Field(8, ge=2, le=64, description="k of the k-nearest-neighbour graph of the clean-up.")
     refine: bool = Field(
@@ -421,7 +440,7 @@ def stage_key(*parts: str) -> str:
 #: code changes a stage's results for the same parameters, so that stores and caches made
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
-STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "2"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "3"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

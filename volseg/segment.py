@@ -53,6 +53,7 @@ import scipy.sparse as sp
 from .creases import crease_capacities, solid_normals, solid_of_shell
 from .errors import InputError, NumericalError
 from .params import SegmentationParams
+from .thickness import thickness_channel
 
 log = logging.getLogger(__name__)
 
@@ -929,10 +930,12 @@ class _RecursiveSplitter:
     partition is kept, so one run serves every K.
     """
 
-    def __init__(self, feats: np.ndarray, mask: np.ndarray, phi: np.ndarray, params: SegmentationParams):
+    def __init__(self, feats: np.ndarray, mask: np.ndarray, phi: np.ndarray, params: SegmentationParams,
+                 merge_columns: int | None = None):
         from scipy import ndimage
 
         self.feats = feats
+        self.merge_columns = merge_columns
         self.mask = mask
         self.phi = phi
         self.params = params
@@ -1105,7 +1108,7 @@ class _RecursiveSplitter:
         lab, _ = _renumber(labels)
         lab = lab.astype(np.int64)
         merges = 0
-        feats = self.feats
+        feats = self.feats if self.merge_columns is None else self.feats[:, : self.merge_columns]
         while lab.max() + 1 > k:
             m = int(lab.max()) + 1
             counts = np.bincount(lab, minlength=m).astype(np.float64)
@@ -1153,7 +1156,11 @@ def _pieces_of_labels(n: int, rows: np.ndarray, cols: np.ndarray, labels: np.nda
 
 
 def coherent_parts(
-    labels: np.ndarray, graph: tuple[np.ndarray, np.ndarray], min_points: int, max_rounds: int = 50
+    labels: np.ndarray,
+    graph: tuple[np.ndarray, np.ndarray],
+    min_points: int,
+    max_rounds: int = 50,
+    islands_only: bool = False,
 ) -> tuple[np.ndarray, dict]:
     """Merge every connected piece of a label smaller than ``min_points`` into its largest neighbour.
 
@@ -1172,6 +1179,12 @@ def coherent_parts(
         Edges of a neighbourhood graph of the n points (e.g. :func:`knn_graph`).
     min_points : int
         Pieces with fewer points are merged.
+    max_rounds : int
+        At most this many rounds.
+    islands_only : bool
+        Merge only islands: the largest piece of every label (ties: the lowest component
+        number) stays whatever its size, so a small region that is one coherent piece —
+        a finger, a table leg — is kept, and only the stray pieces of a label go.
 
     Returns
     -------
@@ -1191,6 +1204,15 @@ def coherent_parts(
     while rounds < max_rounds:
         sizes = np.bincount(comp, minlength=count)
         small = sizes < min_points
+        if islands_only:  # the largest piece of each label (ties: lowest number) is the region itself
+            piece_label = np.empty(count, dtype=np.int64)
+            piece_label[comp] = lab
+            order = np.lexsort((np.arange(count), -sizes, piece_label))
+            main = np.zeros(count, dtype=bool)
+            first = np.ones(count, dtype=bool)
+            first[1:] = piece_label[order][1:] != piece_label[order][:-1]
+            main[order[first]] = True
+            small &= ~main
         if not np.any(small):
             break
         a, b = comp[rows], comp[cols]
@@ -1410,6 +1432,7 @@ class _StageContext:
         self.k = int(eig.node_values.shape[1])
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._capacities: dict[float, np.ndarray | None] = {}
+        self._thickness: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
@@ -1429,10 +1452,22 @@ class _StageContext:
         return grid_graph(self.mask)
 
     @cached_property
+    def solid(self) -> np.ndarray | None:
+        """:func:`solid_of_shell` of Ω; None when Ω encloses nothing."""
+        return solid_of_shell(self.mask)
+
+    @cached_property
     def normals(self) -> np.ndarray | None:
         """:func:`solid_normals` at the nodes of Ω (C order); None when Ω encloses no solid."""
-        solid = solid_of_shell(self.mask)
-        return None if solid is None else solid_normals(solid, self.mask)
+        return None if self.solid is None else solid_normals(self.solid, self.mask)
+
+    def thickness(self, smoothing: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`thickness_channel` of Ω (C order) and the diameter; None when Ω encloses no solid."""
+        key = int(smoothing)
+        if key not in self._thickness:
+            self._thickness[key] = None if self.normals is None else thickness_channel(
+                self.solid, self.mask, self.normals, self.node_graph, key)
+        return self._thickness[key]
 
     def crease_capacities(self, convex_weight: float) -> np.ndarray | None:
         """:func:`crease_capacities` of the node graph, normals of the solid; None when Ω encloses none."""
@@ -1442,6 +1477,24 @@ class _StageContext:
             self._capacities[key] = None if self.normals is None else crease_capacities(
                 coords, self.normals, self.node_graph, convex_weight)
         return self._capacities[key]
+
+
+def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.ndarray) -> tuple[np.ndarray, dict]:
+    """F with the thickness channel appended (weight ``thickness_weight``), and the stats entry."""
+    info = {"enabled": params.thickness_weight > 0, "applied": False, "weight": float(params.thickness_weight),
+            "smoothing": int(params.thickness_smoothing)}
+    if not info["enabled"]:
+        return feats, info
+    t0 = time.perf_counter()
+    found = ctx.thickness(params.thickness_smoothing)
+    if found is None:
+        info["reason"] = "the shell encloses nothing (no solid to measure)"
+        return feats, info
+    channel, diameter = found
+    spacing = float(ctx.eig.grid.spacing)
+    info.update(applied=True, median_diameter=float(np.median(diameter)) * spacing,
+                seconds=time.perf_counter() - t0)
+    return np.concatenate([feats, params.thickness_weight * channel[:, None]], axis=1), info
 
 
 def _check_modes(modes: Sequence[int], k: int) -> None:
@@ -1494,12 +1547,14 @@ def _finish(
     graph = ctx.graph(params.cleanup_knn)
     min_points = int(np.ceil(params.cleanup_fraction * distinct.size))
     if params.cleanup and min_points > 1:
-        distinct, cleanup = coherent_parts(distinct, graph, min_points)
+        distinct, cleanup = coherent_parts(distinct, graph, min_points,
+                                           islands_only=params.cleanup_scope == "islands")
     else:
         count, _ = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
         cleanup = {"merged_pieces": 0, "merged_points": 0, "pieces": int(count), "rounds": 0, "min_points": 0}
     cleanup["enabled"] = bool(params.cleanup)
     cleanup["knn"] = int(params.cleanup_knn)
+    cleanup["scope"] = params.cleanup_scope
     _, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
     labels = distinct[ctx.inverse].astype(np.int32)
     t1 = time.perf_counter()
@@ -1612,7 +1667,12 @@ def segment_eigenfunctions_many(
         p0 = requests[members[0]]
         weights = _mode_weights(eig.eigenvalues, modes, p0.mode_weighting)
         feats, rms = ctx.features(modes, weights)
-        splitter = _RecursiveSplitter(feats, ctx.mask, np.asarray(dens.phi, dtype=np.float64), p0)
+        feats, thickness = _with_thickness(ctx, p0, feats)
+        # merges back to K weigh the eigenfunctions only: a thin connector between two parts lies
+        # between them in the eigenfunctions but far from both in thickness, and with the thickness
+        # channel counted it would outlive a merge of the two parts it joins
+        merge_columns = len(modes) if thickness["applied"] else None
+        splitter = _RecursiveSplitter(feats, ctx.mask, np.asarray(dens.phi, dtype=np.float64), p0, merge_columns)
         fixed = [int(requests[i].regions) for i in members if requests[i].regions != "auto"]
         auto = any(requests[i].regions == "auto" for i in members)
         states, gains, auto_state = splitter.run(
@@ -1647,6 +1707,7 @@ def segment_eigenfunctions_many(
                 "merges": merges,
                 "split_gains": [float(g / splitter.total_sse) for g in gains[:s]],
                 "mode_weights": [float(w) for w in weights],
+                "thickness": thickness,
             }
             seconds = {"seconds_solve": (t1 - t0) / len(members), "seconds_merge": time.perf_counter() - t2}
             results[i] = _finish(ctx, p, codes, feats, rms, list(modes), solve, seconds)
@@ -1683,6 +1744,9 @@ def _paper_segmentation(ctx: _StageContext, params: SegmentationParams, modes: l
         "energies": hist["energies"],
         "iterations": int(hist["iterations"]),
         "stop_reason": str(hist["stop_reason"]),
+        "thickness": {"enabled": params.thickness_weight > 0, "applied": False,
+                      "weight": float(params.thickness_weight), "smoothing": int(params.thickness_smoothing),
+                      "reason": "Algorithms 1 and 2 segment the eigenfunctions only (the paper)"},
     }
     seconds = {
         "seconds_init": t1 - t0,

@@ -86,6 +86,8 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     refine = seg["refine"]  # the dumbbell's shell is closed: its boundary was refined
     assert refine["enabled"] and refine["applied"] and refine["pairs"] == 1 and refine["hops"] == 4
     assert refine["moved_nodes"] >= 0 and seg["seconds"] > 0
+    thickness = seg["thickness"]  # two regions: Algorithm 1, eigenfunctions only
+    assert thickness["enabled"] and not thickness["applied"] and "Algorithm" in thickness["reason"]
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

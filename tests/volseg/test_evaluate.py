@@ -104,13 +104,32 @@ def test_paper_algorithms_stay_for_two_and_four(chains):
     assert by_ball_accuracy(four.labels, shapes.ball_of(pts, 4)) >= 0.9
 
 
-def test_auto_k_finds_the_balls(chains):
+def test_auto_k_finds_the_balls_on_the_eigenfunctions_alone(chains):
+    for count in (3, 4, 5):
+        pts, dens, eig = chains[count]
+        res = compute_segmentation(dens, eig, SegmentationParams(regions="auto", thickness_weight=0))
+        assert res.stop_reason == "auto" and not res.stats["thickness"]["enabled"]
+        assert len(res.regions) == count, (count, res.stats["split_gains"])
+        assert by_ball_accuracy(res.labels, shapes.ball_of(pts, count)) >= 0.9
+
+
+def test_auto_k_with_the_thickness_finds_the_balls_and_the_bars(chains):
+    """Balls of radius 1 joined by bars of radius 0.25: the thickness makes every bar a part of its own."""
     for count in (3, 4, 5):
         pts, dens, eig = chains[count]
         res = compute_segmentation(dens, eig, SegmentationParams(regions="auto"))
-        assert res.stop_reason == "auto"
-        assert len(res.regions) == count, (count, res.stats["split_gains"])
-        assert by_ball_accuracy(res.labels, shapes.ball_of(pts, count)) >= 0.9
+        th = res.stats["thickness"]
+        assert th["applied"] and th["weight"] == 2.0 and th["smoothing"] == 10
+        # the median over Ω is a ball's: 2 cos(0.5) ≈ 1.76 less a part of the shell's thickness
+        assert 1.4 < th["median_diameter"] < 1.9
+        assert len(res.regions) == 2 * count - 1, (count, [r["points"] for r in res.regions])
+        radial = np.hypot(pts[:, 1], pts[:, 2])
+        on_bar = [np.mean(radial[res.labels == r["label"]] < 0.4) for r in res.regions]
+        bars = [r for r, share in zip(res.regions, on_bar) if share > 0.9]
+        assert len(bars) == count - 1 and all(r["points"] > 0 for r in bars)
+        balls = np.isin(res.labels, [r["label"] for r in res.regions if r not in bars])
+        truth = shapes.ball_of(pts, count)
+        assert by_ball_accuracy(res.labels[balls], truth[balls]) >= 0.95
 
 
 def test_many_shares_one_hierarchy_and_matches_single_runs(chains):
@@ -150,6 +169,19 @@ def test_cleanup_merges_islands_into_their_surroundings():
     # nothing to do: unchanged
     again, info2 = coherent_parts(cleaned, graph, min_points=30)
     assert np.array_equal(again, cleaned) and info2["merged_points"] == 0
+
+
+def test_cleanup_of_islands_keeps_a_small_region_that_is_one_piece():
+    """islands_only: the strays go, a small label that is one piece (the 15-point island) stays."""
+    pts, truth, labels, stray, island = _two_halves_with_islands()
+    graph = knn_graph(pts, 8)
+    cleaned, info = coherent_parts(labels, graph, min_points=30, islands_only=True)
+    expected = truth.copy()
+    expected[island] = 2
+    assert np.array_equal(cleaned, expected)
+    assert info["pieces"] == 3 and info["merged_points"] == len(stray)
+    everything, _ = coherent_parts(labels, graph, min_points=30)  # the default merges it too
+    assert np.array_equal(everything, truth)
 
 
 def test_cleanup_keeps_a_separate_piece_of_the_cloud():
