@@ -107,6 +107,9 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> Non
     g.add_argument("--cleanup-fraction", type=float, default=s.cleanup_fraction,
                    help="coherent parts: merge connected pieces smaller than this fraction of the points")
     g.add_argument("--no-cleanup", action="store_true", help="keep stray pieces (no coherent-parts clean-up)")
+    g.add_argument("--cleanup-scope", choices=["islands", "all"], default=s.cleanup_scope,
+                   help="clean-up: merge only the stray pieces of a label ('islands'), or every small piece, "
+                        "whole small regions included ('all')")
     g.add_argument("--no-refine", action="store_true",
                    help="leave the boundaries where the solver put them (no move onto concave creases)")
     g.add_argument("--refine-hops", type=int, default=s.refine_hops,
@@ -153,7 +156,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               refine=not a.no_refine, refine_hops=a.refine_hops,
-                              thickness_weight=a.thickness_weight,
+                              thickness_weight=a.thickness_weight, cleanup_scope=a.cleanup_scope,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
 

@@ -162,7 +162,8 @@ class SegmentationResult:
     stop_reason : str
         'tol', 'stable_labels' or 'max_iter'.
     regions : list of dict
-        Per region: label, points, nodes, mean_F (list).
+        Per region: label, points, nodes, parts, mean_F (list: the region mean of F, the
+        thickness channel last when the recursive splits used it).
     """
 
     labels: np.ndarray

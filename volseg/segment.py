@@ -1102,7 +1102,9 @@ class _RecursiveSplitter:
         """Merge regions of ``labels`` until ``k`` are left: the adjacent pair of least energy increase.
 
         The increase of merging a and b is ``n_a n_b / (n_a + n_b) ‖c_a − c_b‖² − cut_ab``
-        (data term up, the cut between them gone).  Returns the labels 0..k−1 and the
+        (data term up, the cut between them gone), the means ``c`` over the first
+        ``merge_columns`` features (all when None: the thickness channel, appended last,
+        is left out so that a thin connector goes before the parts it joins).  Returns the labels 0..k−1 and the
         number of merges.
         """
         lab, _ = _renumber(labels)
@@ -1785,11 +1787,13 @@ def segment_eigenfunctions(
         ``regions`` [{label, points, nodes, parts, mean_F}] with ``points`` counted
         after the clean-up, ``parts`` the connected pieces of the label on the
         points' k-nearest-neighbour graph and ``mean_F`` the region mean of the
-        (normalised, weighted) modes; ``energies``, ``iterations``, ``stop_reason``
+        (normalised, weighted) modes, and of the thickness channel last when it was
+        applied; ``energies``, ``iterations``, ``stop_reason``
         ('tol', 'stable_labels', 'max_iter' for Algorithms 1/2; 'regions', 'auto' or
         'no_split' for recursive splits), ``modes`` and ``stats`` (seconds, sizes,
-        ``cleanup`` = {merged_pieces, merged_points, pieces, min_points, …},
-        ``parts``).
+        ``cleanup`` = {merged_pieces, merged_points, pieces, min_points, scope, …},
+        ``refine``, ``thickness`` = {enabled, applied, weight, smoothing,
+        median_diameter | reason}, ``parts``).
 
     Notes
     -----
