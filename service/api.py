@@ -843,6 +843,21 @@ def _require(rec: JobRecord, what: str, stage: str | None = None) -> None:
     )
 
 
+def _result(svc: Services, request: Request, job_id: str, what: str, names: list[str] | None,
+            eigen: bool = False) -> tuple[JobRecord, object]:
+    """The job's segmentation artifact (or, with ``eigen``, its eigen artifact) with ``names``.
+
+    404 for an unknown job, 409 until the job (the eigensolve stage, for ``eigen``) has
+    succeeded and when the artifact has gone (see :func:`_require`, :func:`_load`).
+    """
+    rec = _job_or_404(svc, job_id, client_of(request))
+    if eigen:
+        _require(rec, what, "eigensolve")
+        return rec, _load(svc, "eigen", rec.keys["eigen"], names)
+    _require(rec, what)
+    return rec, _load(svc, "segmentation", rec.keys["segmentation"], names)
+
+
 def _npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
@@ -867,9 +882,8 @@ def _npy_bytes(array: np.ndarray) -> bytes:
 def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json", "npy", "csv"] = "json"):
     from volseg.output import labels_bytes
 
-    rec = _job_or_404(svc, job_id, client_of(request))
-    _require(rec, "labels")
-    labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
+    _, art = _result(svc, request, job_id, "labels", ["labels"])
+    labels = art.arrays["labels"]
     if format == "json":
         return Response(labels_bytes(labels, "json"), media_type="application/json")
     media = NPY if format == "npy" else CSV
@@ -889,9 +903,8 @@ def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json"
     responses=_problems(404, 409, 422, 503),
 )
 def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
-    rec = _job_or_404(svc, job_id, client_of(request))
-    _require(rec, "regions")
-    meta = _load(svc, "segmentation", rec.keys["segmentation"], []).meta
+    _, art = _result(svc, request, job_id, "regions", [])
+    meta = art.meta
     stats = meta["stats"]
     return {
         "regions": [{k: r[k] for k in ("label", "points", "nodes", "parts")} for r in meta["regions"]],
@@ -939,9 +952,8 @@ def _download_stem(svc: Services, rec: JobRecord) -> str:
 def get_labels_ply(job_id: JobId, svc: Svc, request: Request, encoding: Literal["binary", "ascii"] = "binary"):
     from volseg.output import labelled_ply_bytes
 
-    rec = _job_or_404(svc, job_id, client_of(request))
-    _require(rec, "labels")
-    labels = _load(svc, "segmentation", rec.keys["segmentation"], ["labels"]).arrays["labels"]
+    rec, art = _result(svc, request, job_id, "labels", ["labels"])
+    labels = art.arrays["labels"]
     cloud = _load(svc, "clouds", rec.cloud_id)
     data = labelled_ply_bytes(
         cloud.arrays["points"], labels, cloud.arrays.get("properties"), binary=encoding == "binary"
@@ -963,9 +975,7 @@ def _finite_or_none(values) -> list[float | None]:
     responses=_problems(404, 409, 422, 503),
 )
 def get_eigenvalues(job_id: JobId, svc: Svc, request: Request) -> dict:
-    rec = _job_or_404(svc, job_id, client_of(request))
-    _require(rec, "eigenvalues", "eigensolve")
-    art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "tangential_fraction"])
+    _, art = _result(svc, request, job_id, "eigenvalues", ["eigenvalues", "tangential_fraction"], eigen=True)
     return {
         "eigenvalues": _finite_or_none(art.arrays["eigenvalues"]),
         "tangential_fraction": _finite_or_none(art.arrays["tangential_fraction"]),
@@ -1031,9 +1041,8 @@ _GRID_HEADERS = {
 def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, request: Request, format: Literal["npy", "nrrd"] = "npy"):
     from volseg.output import volume_nrrd_bytes
 
-    rec = _job_or_404(svc, job_id, client_of(request))
-    _require(rec, "eigenfunctions", "eigensolve")
-    art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "omega_index", "node_values"])
+    _, art = _result(svc, request, job_id, "eigenfunctions", ["eigenvalues", "omega_index", "node_values"],
+                     eigen=True)
     _mode_or_404(art, mode)
     grid = art.meta["grid"]
     shape = tuple(int(v) for v in grid["shape"])
@@ -1066,9 +1075,7 @@ def get_eigenfunction(job_id: JobId, mode: Mode, svc: Svc, request: Request, for
 def get_eigenfunction_points(
     job_id: JobId, mode: Mode, svc: Svc, request: Request, format: Literal["json", "npy"] = "json"
 ):
-    rec = _job_or_404(svc, job_id, client_of(request))
-    _require(rec, "eigenfunctions", "eigensolve")
-    art = _load(svc, "eigen", rec.keys["eigen"], ["eigenvalues", "point_values"])
+    _, art = _result(svc, request, job_id, "eigenfunctions", ["eigenvalues", "point_values"], eigen=True)
     _mode_or_404(art, mode)
     values = art.arrays["point_values"][:, mode]
     if format == "npy":
