@@ -87,9 +87,15 @@ def shape_diameter(
     logarithm), so the value is not corrected to 2R.  A ray from a part the shell fills (no
     solid of its own) marches on across the gap to the next solid it meets; stopping it where
     it leaves the shape instead was measured on the benchmark and did no better (auto 1−RI
-    0.244 against 0.237).  Cost: one nearest-node look-up per
-    ray and step, marching only the rays still inside (about ``rays`` × Σ chords / ``step``
-    look-ups).
+    0.244 against 0.237).
+
+    Cost: one nearest-node look-up per ray and sample, except that a ray skips the samples
+    its clearance (the distance to the nearest node of the other kind, solid or not, less
+    √3 for the two roundings) proves to be of its current kind — the chords are exactly
+    those of the plain march (tested), and the march through a body or across a gap takes
+    a few look-ups instead of one per half spacing: on the full Stanford Bunny (102,463
+    nodes of Ω, 717,241 rays) 0.53 s (``benchmarks/bench_thickness.py``); the plain march
+    took 8.1 s, and 17.2 s with ``scipy.ndimage.map_coordinates`` for the look-ups.
     """
     from scipy import ndimage
 
@@ -101,21 +107,38 @@ def shape_diameter(
     normals[no_normal] = (0.0, 0.0, 1.0)
     dirs = _cone_directions(normals, int(rays), float(cone)).reshape(-1, 3)
     origin = np.tile(start, (int(rays), 1))
-    inside = solid.astype(np.float32)
-    chord = np.full(origin.shape[0], np.nan)
-    entered_at = np.full(origin.shape[0], np.nan)
-    active = np.arange(origin.shape[0])
+    flat = np.ascontiguousarray(solid).ravel()
+    shape = np.asarray(solid.shape, dtype=np.int64)
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
+    # distance from each node to the nearest node of the other kind (solid / not solid): every
+    # sample point within that distance less √3 (two roundings to the nearest node) has the
+    # same kind, so a ray may skip those samples — the result is that of the plain march
+    clearance = np.where(solid, ndimage.distance_transform_edt(solid),
+                         ndimage.distance_transform_edt(~solid)).ravel() - np.sqrt(3.0)
+    n_rays = origin.shape[0]
+    chord = np.full(n_rays, np.nan)
+    entered_at = np.full(n_rays, np.nan)
+    t = np.zeros(n_rays)
+    active = np.arange(n_rays)
     t_max = float(np.linalg.norm(solid.shape))
-    t = 0.0
-    while active.size and t <= t_max:
-        at = origin[active] + t * dirs[active]
-        now = ndimage.map_coordinates(inside, at.T, order=0, mode="constant", cval=0.0) > 0.5
+    while active.size:
+        ta = t[active]
+        node = np.floor(origin[active] + ta[:, None] * dirs[active] + 0.5).astype(np.int64)  # the nearest node
+        in_grid = np.all((node >= 0) & (node < shape), axis=1)
+        flat_node = node[in_grid] @ strides
+        now = np.zeros(active.size, dtype=bool)
+        now[in_grid] = flat[flat_node]
         fresh = now & np.isnan(entered_at[active])
-        entered_at[active[fresh]] = t
-        left = ~now & ~np.isnan(entered_at[active])
-        chord[active[left]] = t - entered_at[active[left]]
-        active = active[~left]
-        t += step
+        entered_at[active[fresh]] = ta[fresh]
+        entered = ~np.isnan(entered_at[active])
+        left = ~now & entered
+        chord[active[left]] = ta[left] - entered_at[active[left]]
+        skip = np.zeros(active.size)
+        skip[in_grid] = np.floor(np.maximum(clearance[flat_node], 0.0) / step) * step
+        t[active] = ta + np.maximum(skip, step)
+        # a ray past the grid's border never comes back (the grid is a box): it meets no solid
+        done = left | (~in_grid & ~entered) | (t[active] > t_max)
+        active = active[~done]
     per_ray = chord.reshape(int(rays), n)
     per_ray[:, no_normal] = np.nan
     found = np.isfinite(per_ray).any(axis=0)

@@ -74,3 +74,35 @@ def test_thickness_channel_is_standardised_and_low_on_the_thin_part():
     # two values, log 2 apart: the standardised channel is +a on one ball and −b on the other
     assert channel[big].min() > 0 > channel[~big].max()
     assert np.median(diameter[big]) / np.median(diameter[~big]) == pytest.approx(2.0, rel=0.08)
+
+
+def _plain_march(solid, start, direction, step=0.5):
+    """One ray, sample by sample: the chord from where it first enters the solid to where it leaves."""
+    entered = None
+    t_max = float(np.linalg.norm(solid.shape))
+    t = 0.0
+    while t <= t_max:
+        node = np.floor(start + t * direction + 0.5).astype(int)
+        if np.any(node < 0) or np.any(node >= solid.shape):
+            return None if entered is None else t - entered
+        inside = bool(solid[tuple(node)])
+        if inside and entered is None:
+            entered = t
+        elif not inside and entered is not None:
+            return t - entered
+        t += step
+    return None
+
+
+def test_skipping_by_the_clearance_gives_the_plain_march():
+    """The skips over samples of one kind change nothing: every ray's chord against a plain march."""
+    mask = sphere_shell(-14, 12) | sphere_shell(16, 6)
+    solid, normals = _solid_and_normals(mask)
+    nodes = np.stack(np.nonzero(mask), axis=1).astype(float)
+    pick = np.random.default_rng(0).choice(len(nodes), 60, replace=False)
+    for rays, cone in ((1, 0.0), (7, 0.5)):
+        d = T.shape_diameter(solid, mask, normals, rays=rays, cone=cone)
+        dirs = T._cone_directions(normals, rays, cone)
+        for i in pick:
+            chords = [c for c in (_plain_march(solid, nodes[i], dirs[r, i]) for r in range(rays)) if c is not None]
+            assert d[i] == max(np.median(chords), 1.0)

@@ -1,0 +1,79 @@
+"""What the thickness channel costs: the shape diameter and the automatic segmentation with and without it.
+
+    python benchmarks/bench_thickness.py [--repeat 3] [--models dumbbell bunny-res2 bunny]
+
+For each cloud: density and eigen stage with the defaults (not timed), then the shape diameter of
+the solid Ω bounds (:func:`volseg.thickness.shape_diameter`; the solid and normals are computed
+before the clock starts) and ``compute_segmentation(regions='auto')`` with the default
+``thickness_weight`` and with 0.  Fastest of ``--repeat`` runs.  The figures are in
+docs/benchmarks.md and docs/method.md §6.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from volseg.io import read_cloud  # noqa: E402
+from volseg.params import EigenParams, SegmentationParams  # noqa: E402
+from volseg.pipeline import compute_density, compute_eigen, compute_segmentation  # noqa: E402
+from volseg.segment import _StageContext  # noqa: E402
+from volseg.thickness import shape_diameter  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BUNNY = ROOT.parent / "shared" / "data" / "models" / "bunny_stanford"
+CLOUDS = {
+    "dumbbell": ROOT / "samples" / "dumbbell.ply",
+    "bunny-res2": BUNNY / "bun_zipper_res2.ply",
+    "bunny": BUNNY / "bun_zipper.ply",
+}
+
+
+def _fastest(fn, repeat: int):
+    best, out = np.inf, None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--models", nargs="*", default=list(CLOUDS))
+    a = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    print("| cloud | points | nodes of Ω | rays | shape diameter s | auto segmentation s | without thickness s | regions (with / without) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in a.models:
+        path = CLOUDS[name]
+        if not path.exists():
+            print(f"| {name} | skipped: {path} not found | | | | | | |")
+            continue
+        cloud = read_cloud(str(path))
+        points = getattr(cloud, "points", cloud)
+        dens = compute_density(points)
+        eig = compute_eigen(dens, EigenParams())
+        ctx = _StageContext(dens, eig)
+        if ctx.solid is None:
+            print(f"| {name} | {len(points)} | {ctx.omega_index.size} | – | the shell encloses nothing | | | |")
+            continue
+        normals = ctx.normals
+        t_sd, _ = _fastest(lambda: shape_diameter(ctx.solid, ctx.mask, normals), a.repeat)
+        t_on, on = _fastest(lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto")), a.repeat)
+        t_off, off = _fastest(
+            lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto", thickness_weight=0)), a.repeat)
+        print(f"| {name} | {len(points):,} | {ctx.omega_index.size:,} | {7 * ctx.omega_index.size:,} | {t_sd:.2f} "
+              f"| {t_on:.2f} | {t_off:.2f} | {len(on.regions)} / {len(off.regions)} |")
+
+
+if __name__ == "__main__":
+    main()
