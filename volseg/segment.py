@@ -1206,9 +1206,9 @@ def coherent_parts(
     while rounds < max_rounds:
         sizes = np.bincount(comp, minlength=count)
         small = sizes < min_points
+        piece_label = np.empty(count, dtype=np.int64)
+        piece_label[comp] = lab
         if islands_only:  # the largest piece of each label (ties: lowest number) is the region itself
-            piece_label = np.empty(count, dtype=np.int64)
-            piece_label[comp] = lab
             order = np.lexsort((np.arange(count), -sizes, piece_label))
             main = np.zeros(count, dtype=bool)
             first = np.ones(count, dtype=bool)
@@ -1236,8 +1236,6 @@ def coherent_parts(
             if np.array_equal(nxt, target):
                 break
             target = nxt
-        piece_label = np.empty(count, dtype=np.int64)
-        piece_label[comp] = lab
         merged_pieces += int(np.count_nonzero(target != np.arange(count)))
         lab = piece_label[target[comp]]
         count, comp = _pieces_of_labels(n, rows, cols, lab)
