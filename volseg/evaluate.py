@@ -474,7 +474,7 @@ def evaluate_model(
             "modes": res.modes,
             "cleanup": res.stats["cleanup"],
             "refine": res.stats["refine"],
-            "thickness": res.stats.get("thickness"),
+            "thickness": res.stats["thickness"],
         }
     if "by-segmentation" in config.protocols:
         rows, per_seg = [], []

@@ -1479,10 +1479,18 @@ class _StageContext:
         return self._capacities[key]
 
 
-def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.ndarray) -> tuple[np.ndarray, dict]:
-    """F with the thickness channel appended (weight ``thickness_weight``), and the stats entry."""
+def _thickness_stats(params: SegmentationParams, reason: str | None = None) -> dict:
+    """The ``stats.thickness`` entry before anything was applied (with ``reason``: why it was not)."""
     info = {"enabled": params.thickness_weight > 0, "applied": False, "weight": float(params.thickness_weight),
             "smoothing": int(params.thickness_smoothing)}
+    if reason is not None:
+        info["reason"] = reason
+    return info
+
+
+def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.ndarray) -> tuple[np.ndarray, dict]:
+    """F with the thickness channel appended (weight ``thickness_weight``), and the stats entry."""
+    info = _thickness_stats(params)
     if not info["enabled"]:
         return feats, info
     t0 = time.perf_counter()
@@ -1744,9 +1752,7 @@ def _paper_segmentation(ctx: _StageContext, params: SegmentationParams, modes: l
         "energies": hist["energies"],
         "iterations": int(hist["iterations"]),
         "stop_reason": str(hist["stop_reason"]),
-        "thickness": {"enabled": params.thickness_weight > 0, "applied": False,
-                      "weight": float(params.thickness_weight), "smoothing": int(params.thickness_smoothing),
-                      "reason": "Algorithms 1 and 2 segment the eigenfunctions only (the paper)"},
+        "thickness": _thickness_stats(params, "Algorithms 1 and 2 segment the eigenfunctions only (the paper)"),
     }
     seconds = {
         "seconds_init": t1 - t0,
