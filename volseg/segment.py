@@ -460,9 +460,9 @@ def _kmeans(feats: np.ndarray, k: int, seed: int = 0, iters: int = 100) -> np.nd
     return labels
 
 
-def _face_adjacency(mask: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
-    """(k, k) number of grid edges inside Ω joining label i and label j (labels in C order of Ω)."""
-    rows, cols = grid_graph(mask)
+def _face_adjacency(graph: tuple[np.ndarray, np.ndarray], labels: np.ndarray, k: int) -> np.ndarray:
+    """(k, k) number of edges of Ω's :func:`grid_graph` joining label i and label j (labels in C order of Ω)."""
+    rows, cols = graph
     x, y = labels[rows], labels[cols]
     ok = x != y
     adj = np.zeros((k, k), dtype=np.int64)
@@ -476,7 +476,7 @@ def _gray_codes(mask: np.ndarray, clusters: np.ndarray) -> np.ndarray:
     Between regions whose codes differ in both bits the cut is paid twice (once by
     each ψ); the assignment minimising Σ adjacency × Hamming distance avoids that.
     """
-    adj = _face_adjacency(mask, clusters, 4)
+    adj = _face_adjacency(grid_graph(mask), clusters, 4)
     ham = np.array([[bin(i ^ j).count("1") for j in range(4)] for i in range(4)])
     best, best_cost = None, None
     for perm in itertools.permutations(range(4)):
@@ -931,11 +931,12 @@ class _RecursiveSplitter:
     """
 
     def __init__(self, feats: np.ndarray, mask: np.ndarray, phi: np.ndarray, params: SegmentationParams,
-                 merge_columns: int | None = None):
+                 merge_columns: int | None = None, graph: tuple[np.ndarray, np.ndarray] | None = None):
         from scipy import ndimage
 
         self.feats = feats
         self.merge_columns = merge_columns
+        self._graph = graph  # Ω's grid graph for the merges (the caller's, or built on the first merge)
         self.mask = mask
         self.phi = phi
         self.params = params
@@ -1111,12 +1112,14 @@ class _RecursiveSplitter:
         lab = lab.astype(np.int64)
         merges = 0
         feats = self.feats if self.merge_columns is None else self.feats[:, : self.merge_columns]
+        if lab.max() + 1 > k and self._graph is None:
+            self._graph = grid_graph(self.mask)
         while lab.max() + 1 > k:
             m = int(lab.max()) + 1
             counts = np.bincount(lab, minlength=m).astype(np.float64)
             sums = np.stack([np.bincount(lab, weights=f, minlength=m) for f in feats.T], axis=1)
             means = sums / counts[:, None]
-            adj = _face_adjacency(self.mask, lab, m).astype(np.float64)
+            adj = _face_adjacency(self._graph, lab, m).astype(np.float64)
             d2 = ((means[:, None, :] - means[None, :, :]) ** 2).sum(axis=2)
             cost = self.data_weight * counts[:, None] * counts[None, :] / (counts[:, None] + counts[None, :]) * d2 - adj
             allowed = adj > 0
@@ -1680,7 +1683,8 @@ def segment_eigenfunctions_many(
         # between them in the eigenfunctions but far from both in thickness, and with the thickness
         # channel counted it would outlive a merge of the two parts it joins
         merge_columns = len(modes) if thickness["applied"] else None
-        splitter = _RecursiveSplitter(feats, ctx.mask, np.asarray(dens.phi, dtype=np.float64), p0, merge_columns)
+        splitter = _RecursiveSplitter(feats, ctx.mask, np.asarray(dens.phi, dtype=np.float64), p0, merge_columns,
+                                      ctx.node_graph)
         fixed = [int(requests[i].regions) for i in members if requests[i].regions != "auto"]
         auto = any(requests[i].regions == "auto" for i in members)
         states, gains, auto_state = splitter.run(
