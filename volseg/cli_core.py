@@ -117,6 +117,8 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> Non
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
                    help="recursive splits: weight of the shape-diameter channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
+    g.add_argument("--thickness-smoothing", type=int, default=s.thickness_smoothing,
+                   help="rounds of neighbour averaging of the log shape diameter on the grid graph of Ω")
     g.add_argument("--mu", type=float, default=s.mu, help="split-Bregman penalty μ")
     g.add_argument("--seg-tol", type=float, default=s.tol, help="ε0: stop when ‖ψⁿ⁺¹−ψⁿ‖/√n ≤ this")
     g.add_argument("--max-iter", type=int, default=s.max_iter, help="N0: at most this many iterations")
@@ -156,7 +158,8 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               refine=not a.no_refine, refine_hops=a.refine_hops,
-                              thickness_weight=a.thickness_weight, cleanup_scope=a.cleanup_scope,
+                              thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
+                              cleanup_scope=a.cleanup_scope,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
 

@@ -86,8 +86,8 @@ def shape_diameter(
     the side.  Only ratios matter to the segmentation (the channel is the standardised
     logarithm), so the value is not corrected to 2R.  A ray from a part the shell fills (no
     solid of its own) marches on across the gap to the next solid it meets; stopping it where
-    it leaves the shape instead was measured on the benchmark and did no better (auto 1−RI
-    0.244 against 0.237).
+    it leaves the shape instead was measured on the benchmark (a throw-away script on the
+    cached stages) and did no better (auto 1−RI 0.244 against 0.237).
 
     Cost: one nearest-node look-up per ray and sample, except that a ray skips the samples
     its clearance (the distance to the nearest node of the other kind, solid or not, less

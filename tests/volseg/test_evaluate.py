@@ -333,7 +333,7 @@ def test_evaluate_takes_the_segment_commands_options(glasses_and_hand, tmp_path)
     psb, cache, _ = glasses_and_hand
     options = ["--modes", "1,2,3", "--mode-weighting", "none", "--split-threshold", "0.2", "--mu", "5",
                "--max-iter", "40", "--cleanup-fraction", "0.02", "--init", "kmeans", "--thickness-weight", "0.5",
-               "--cleanup-scope", "all"]
+               "--thickness-smoothing", "3", "--cleanup-scope", "all"]
     out = tmp_path / "result.json"
     assert main(["evaluate", "--psb", str(psb), "--models", "52", "--protocol", "auto", "--cache-dir", str(cache),
                  "-o", str(out), *options]) == 0
@@ -343,7 +343,7 @@ def test_evaluate_takes_the_segment_commands_options(glasses_and_hand, tmp_path)
     expected = cli_core.segment_params(parser.parse_args(["--regions", "auto", *options]))
     assert recorded == expected
     assert recorded.modes == [1, 2, 3] and recorded.mode_weighting == "none" and recorded.mu == 5.0
-    assert recorded.thickness_weight == 0.5 and recorded.cleanup_scope == "all"
+    assert recorded.thickness_weight == 0.5 and recorded.thickness_smoothing == 3 and recorded.cleanup_scope == "all"
     assert recorded != SegmentationParams(regions="auto")
     doc = json.loads(out.read_text())
     assert doc["models"][0]["auto"]["modes"] == [1, 2, 3]
