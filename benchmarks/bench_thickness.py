@@ -1,11 +1,12 @@
-"""What the thickness channel costs: the shape diameter and the automatic segmentation with and without it.
+"""What the thickness channel costs: both measures and the automatic segmentation with and without it.
 
     python benchmarks/bench_thickness.py [--repeat 3] [--models dumbbell bunny-res2 bunny]
 
-For each cloud: density and eigen stage with the defaults (not timed), then the shape diameter of
-the solid Ω bounds (:func:`volseg.thickness.shape_diameter`; the solid and normals are computed
-before the clock starts) and ``compute_segmentation(regions='auto')`` with the default
-``thickness_weight`` and with 0.  Fastest of ``--repeat`` runs.  The figures are in
+For each cloud: density and eigen stage with the defaults (not timed), then the local thickness of
+the filled shape (:func:`volseg.thickness.local_thickness`, the default measure), the shape
+diameter of the solid Ω bounds (:func:`volseg.thickness.shape_diameter`; the solid and normals
+are computed before the clock starts) and ``compute_segmentation(regions='auto')`` with the
+default ``thickness_weight`` and with 0.  Fastest of ``--repeat`` runs.  The figures are in
 docs/benchmarks.md and docs/method.md §6.
 """
 
@@ -25,7 +26,7 @@ from volseg.io import read_cloud  # noqa: E402
 from volseg.params import EigenParams, SegmentationParams  # noqa: E402
 from volseg.pipeline import compute_density, compute_eigen, compute_segmentation  # noqa: E402
 from volseg.segment import _StageContext  # noqa: E402
-from volseg.thickness import shape_diameter  # noqa: E402
+from volseg.thickness import filled_shape, local_thickness, shape_diameter  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNNY = ROOT.parent / "shared" / "data" / "models" / "bunny_stanford"
@@ -51,8 +52,9 @@ def main() -> None:
     ap.add_argument("--models", nargs="*", default=list(CLOUDS))
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    print("| cloud | points | nodes of Ω | rays | shape diameter s | auto segmentation s | without thickness s | regions (with / without) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| cloud | points | nodes of Ω | grid nodes | local thickness s | rays | shape diameter s "
+          "| auto segmentation s | without thickness s | regions (with / without) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in a.models:
         path = CLOUDS[name]
         if not path.exists():
@@ -64,14 +66,17 @@ def main() -> None:
         eig = compute_eigen(dens, EigenParams())
         ctx = _StageContext(dens, eig)
         if ctx.solid is None:
-            print(f"| {name} | {len(points)} | {ctx.omega_index.size} | – | the shell encloses nothing | | | |")
+            print(f"| {name} | {len(points)} | {ctx.omega_index.size} | {ctx.mask.size} | the shell encloses nothing "
+                  "| | | | | |")
             continue
         normals = ctx.normals
+        t_lt, _ = _fastest(lambda: local_thickness(filled_shape(ctx.mask, ctx.solid)), a.repeat)
         t_sd, _ = _fastest(lambda: shape_diameter(ctx.solid, ctx.mask, normals), a.repeat)
         t_on, on = _fastest(lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto")), a.repeat)
         t_off, off = _fastest(
             lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto", thickness_weight=0)), a.repeat)
-        print(f"| {name} | {len(points):,} | {ctx.omega_index.size:,} | {7 * ctx.omega_index.size:,} | {t_sd:.2f} "
+        print(f"| {name} | {len(points):,} | {ctx.omega_index.size:,} | {ctx.mask.size:,} | {t_lt:.2f} "
+              f"| {7 * ctx.omega_index.size:,} | {t_sd:.2f} "
               f"| {t_on:.2f} | {t_off:.2f} | {len(on.regions)} / {len(off.regions)} |")
 
 

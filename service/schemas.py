@@ -192,7 +192,7 @@ class Segmentation(BaseModel):
                          "encloses nothing), pairs, moved_nodes, hops (docs/method.md §7).")
     thickness: dict = Field(description="The thickness channel of recursive splits: enabled, applied (false "
                             "with a reason for Algorithms 1 and 2 and when Ω encloses nothing), weight, smoothing, "
-                            "median_diameter (model units) (docs/method.md §6).")
+                            "measure, median_diameter (model units) (docs/method.md §6).")
     seconds: float = Field(ge=0, description="Time of the segmentation stage.")
 
 

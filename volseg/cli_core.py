@@ -115,10 +115,13 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> Non
     g.add_argument("--refine-hops", type=int, default=s.refine_hops,
                    help="boundaries on creases: how far (grid spacings) a boundary may move")
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
-                   help="recursive splits: weight of the shape-diameter channel appended to the eigenfunctions "
+                   help="recursive splits: weight of the thickness channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
+    g.add_argument("--thickness-measure", choices=["local", "shape-diameter"], default=s.thickness_measure,
+                   help="recursive splits: the local thickness of the filled shape (the largest inscribed ball "
+                        "containing the node) or the shape diameter of the enclosed solid (a cone of inward rays)")
     g.add_argument("--thickness-smoothing", type=int, default=s.thickness_smoothing,
-                   help="rounds of neighbour averaging of the log shape diameter on the grid graph of Ω")
+                   help="rounds of neighbour averaging of the log thickness on the grid graph of Ω")
     g.add_argument("--mu", type=float, default=s.mu, help="split-Bregman penalty μ")
     g.add_argument("--seg-tol", type=float, default=s.tol, help="ε0: stop when ‖ψⁿ⁺¹−ψⁿ‖/√n ≤ this")
     g.add_argument("--max-iter", type=int, default=s.max_iter, help="N0: at most this many iterations")
@@ -159,6 +162,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               refine=not a.no_refine, refine_hops=a.refine_hops,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
+                              thickness_measure=a.thickness_measure,
                               cleanup_scope=a.cleanup_scope,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
@@ -321,7 +325,8 @@ def cmd_segment(a) -> int:
     th = seg.stats.get("thickness", {})
     features = f"modes {seg.modes}"
     if th.get("applied"):
-        features += f" + thickness (weight {th['weight']:g}, median diameter {th['median_diameter']:.3g})"
+        features += (f" + thickness ({th.get('measure', 'local')}, weight {th['weight']:g}, "
+                     f"median {th['median_diameter']:.3g})")
     elif th.get("enabled") and th.get("reason"):
         features += f" (no thickness: {th['reason']})"
     print(

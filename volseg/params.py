@@ -265,17 +265,23 @@ class SegmentationParams(_Model):
         "dominate), 'none' = all equal.  Algorithms 1 and 2 always weigh the modes equally (the paper).",
     )
     thickness_weight: float = Field(
-        2.0,
+        3.0,
         ge=0,
         le=100,
         description="Recursive splits: weight of the thickness channel appended to F — the standardised "
-        "logarithm of the shape diameter (the median chord of the solid Ω's closed shell bounds along a cone "
-        "of inward rays, smoothed on the grid graph), so that cuts go where the thickness changes and a body "
-        "of one thickness stays whole.  0 = eigenfunctions only; skipped when the shell encloses nothing.  "
-        "See docs/method.md §6.",
+        "logarithm of the thickness at the nodes of Ω (thickness_measure), smoothed on the grid graph, so "
+        "that cuts go where the thickness changes and a body of one thickness stays whole.  0 = "
+        "eigenfunctions only; skipped when the shell encloses nothing.  See docs/method.md §6.",
+    )
+    thickness_measure: Literal["local", "shape-diameter"] = Field(
+        "local",
+        description="Recursive splits: how the thickness is measured — 'local' = the diameter of the largest "
+        "ball inside Ω and the solid it encloses that contains the node (distance transforms; also where "
+        "the shell fills a thin part), 'shape-diameter' = the median chord of the enclosed solid along a "
+        "cone of inward rays.",
     )
     thickness_smoothing: int = Field(
-        10, ge=0, le=500, description="Rounds of neighbour averaging of the log shape diameter on Ω's grid graph."
+        20, ge=0, le=500, description="Rounds of neighbour averaging of the log thickness on Ω's grid graph."
     )
     cleanup: bool = Field(
         True,
@@ -440,7 +446,7 @@ def stage_key(*parts: str) -> str:
 #: code changes a stage's results for the same parameters, so that stores and caches made
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
-STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "3"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "4"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

@@ -1435,7 +1435,7 @@ class _StageContext:
         self.k = int(eig.node_values.shape[1])
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._capacities: dict[float, np.ndarray | None] = {}
-        self._thickness: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+        self._thickness: dict[tuple[int, str], tuple[np.ndarray, np.ndarray] | None] = {}
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
@@ -1464,12 +1464,20 @@ class _StageContext:
         """:func:`solid_normals` at the nodes of Ω (C order); None when Ω encloses no solid."""
         return None if self.solid is None else solid_normals(self.solid, self.mask)
 
-    def thickness(self, smoothing: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """:func:`thickness_channel` of Ω (C order) and the diameter; None when Ω encloses no solid."""
-        key = int(smoothing)
+    def thickness(self, smoothing: int, measure: str = "local") -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`thickness_channel` of Ω (C order) and the thickness; None when Ω encloses no solid.
+
+        Both measures need the enclosed solid: the local thickness of an open shell (Ω alone)
+        measures the shell, not the shape, and made the benchmark worse (docs/method.md §6).
+        """
+        key = (int(smoothing), measure)
         if key not in self._thickness:
-            self._thickness[key] = None if self.normals is None else thickness_channel(
-                self.solid, self.mask, self.normals, self.node_graph, key)
+            if self.solid is None:
+                self._thickness[key] = None
+            else:
+                normals = self.normals if measure == "shape-diameter" else None
+                self._thickness[key] = thickness_channel(self.solid, self.mask, normals, self.node_graph,
+                                                         int(smoothing), measure)
         return self._thickness[key]
 
     def crease_capacities(self, convex_weight: float) -> np.ndarray | None:
@@ -1485,7 +1493,7 @@ class _StageContext:
 def _thickness_stats(params: SegmentationParams, reason: str | None = None) -> dict:
     """The ``stats.thickness`` entry before anything was applied (with ``reason``: why it was not)."""
     info = {"enabled": params.thickness_weight > 0, "applied": False, "weight": float(params.thickness_weight),
-            "smoothing": int(params.thickness_smoothing)}
+            "smoothing": int(params.thickness_smoothing), "measure": params.thickness_measure}
     if reason is not None:
         info["reason"] = reason
     return info
@@ -1497,7 +1505,7 @@ def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.nd
     if not info["enabled"]:
         return feats, info
     t0 = time.perf_counter()
-    found = ctx.thickness(params.thickness_smoothing)
+    found = ctx.thickness(params.thickness_smoothing, params.thickness_measure)
     if found is None:
         info["reason"] = "the shell encloses nothing (no solid to measure)"
         return feats, info

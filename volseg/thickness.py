@@ -1,22 +1,37 @@
-"""How thick the shape is at every node of Ω: the shape diameter of the solid the shell bounds.
+"""How thick the shape is at every node of Ω: the local thickness of the filled shape.
 
 People cut shapes where the thickness changes — an arm is thinner than the body it joins, a
 table leg thinner than the top — and leave a body of one thickness whole.  The eigenfunctions
 of the operator know where a shape is narrow but vary smoothly along a thick body, so a
-piecewise-constant fit of them alone cuts bodies in halves.  The shape diameter of Shapira,
-Shamir and Cohen-Or (2008) measures the local thickness; as one more channel of the features
+piecewise-constant fit of them alone cuts bodies in halves.  A thickness measure — the local
+thickness of Hildebrand and Rüegsegger (1997) or the shape diameter of Shapira, Shamir and
+Cohen-Or (2008) — as one more channel of the features
 (``SegmentationParams.thickness_weight``) it makes a region of one thickness cheap to keep
 whole and a cut at a change of thickness worth more.
 
-* :func:`shape_diameter` — per node of Ω, the median length of the chords a cone of rays
-  around the inward normal cuts from the solid (:func:`volseg.creases.solid_of_shell`,
-  normals :func:`volseg.creases.solid_normals`), in grid spacings;
+* :func:`local_thickness` (default measure, ``SegmentationParams.thickness_measure = "local"``)
+  — per node, the diameter of the largest ball inside the filled shape (Ω together with the
+  solid it encloses, :func:`filled_shape`) that contains the node (Hildebrand and Rüegsegger
+  1997), from Euclidean distance transforms, in grid spacings.  It needs no normals and
+  measures the thin parts the shell fills (thin walls, and under noise thin legs) as the
+  shell's thickness there, where the shape diameter's rays find no solid of their own: noise
+  thickens the filled shape a little everywhere instead of removing the inside of thin parts.
+  The segmentation uses it only where the shell encloses a solid (on an open shell, Ω alone,
+  it measures the shell, not the shape, and made the benchmark worse);
+* :func:`shape_diameter` (``"shape-diameter"``) — per node of Ω, the median length of the
+  chords a cone of rays around the inward normal cuts from the solid
+  (:func:`volseg.creases.solid_of_shell`, normals :func:`volseg.creases.solid_normals`), in
+  grid spacings (Shapira, Shamir and Cohen-Or 2008); only where the shell encloses a solid;
 * :func:`smooth_on_graph` — repeated neighbour averaging on a graph (the grid graph of Ω),
-  which removes the rays' noise without moving a change of thickness far;
-* :func:`thickness_channel` — both, as the standardised logarithm the segmentation appends.
+  which removes the measure's noise without moving a change of thickness far;
+* :func:`thickness_channel` — a measure and the smoothing, as the standardised logarithm the
+  segmentation appends.
 
 References
 ----------
+Hildebrand, T. and Rüegsegger, P. (1997) A new method for the model-independent assessment of
+thickness in three-dimensional images.  Journal of Microscopy 185(1), 67–75.
+
 Shapira, L., Shamir, A. and Cohen-Or, D. (2008) Consistent mesh partitioning and skeletonisation
 using the shape diameter function.  The Visual Computer 24(4), 249–259.
 """
@@ -28,6 +43,86 @@ import logging
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+
+def filled_shape(mask: np.ndarray, solid: np.ndarray | None) -> np.ndarray:
+    """Ω together with the solid it encloses (:func:`volseg.creases.solid_of_shell`; None: Ω alone)."""
+    return mask if solid is None else mask | solid
+
+
+def local_thickness(shape: np.ndarray, level_factor: float = 1.05) -> np.ndarray:
+    """Local thickness of a binary shape: the diameter of the largest inscribed ball containing each node.
+
+    Parameters
+    ----------
+    shape : (nx, ny, nz) bool
+        The shape on the grid (:func:`filled_shape`).
+    level_factor : float
+        Ball radii are tried at the levels r = 1, f, f², … (f = ``level_factor`` > 1) up
+        to the largest distance inside the shape; the result is exact to this factor.
+
+    Returns
+    -------
+    (nx, ny, nz) float
+        ``2 max{r : some node c has d(c) ≥ r and |x − c| ≤ f r}`` at every node x of the
+        shape (d = its Euclidean distance transform, the distance to the nearest node
+        outside; f = ``level_factor``), 0 outside; grid spacings, at least 2 inside (every
+        node has d ≥ 1).
+
+    Notes
+    -----
+    The definition of Hildebrand and Rüegsegger (1997) with the radii in bins
+    [r, f r): for each level r, the centres ``{d ≥ r}`` are grown by f r (the bin's top,
+    so that a centre with d just above r still reaches its whole ball) with one more
+    distance transform, and a node reached takes r — the bin's bottom, so the value is
+    low by less than the factor f, and a node up to f r from a centre of depth r counts.
+    On a ball of radius R every node lies in the ball about the centre, so the whole ball
+    has 2R (to the level factor and the grid); a slab or a rod has its own width everywhere, its ends included —
+    unlike the distance transform itself, which falls to zero at the surface.  Each
+    level's transform runs on the bounding box of the centres grown by f r, and a level
+    with the same centres as the next one is skipped (the next reaches more, with a larger
+    value).  Cost (``benchmarks/bench_thickness.py``): one distance transform per level
+    kept, at most log(d_max) / log f of them.
+    """
+    from scipy import ndimage
+
+    shape = np.asarray(shape, dtype=bool)
+    factor = float(level_factor)
+    if factor <= 1.0:
+        raise ValueError("level_factor must be > 1")
+    result = np.zeros(shape.shape)
+    if not shape.any():
+        return result
+    # everything happens inside the shape's bounding box and one node round it (the outside there
+    # is all the distance transform needs, and only nodes of the shape take values)
+    where = np.nonzero(shape)
+    crop = tuple(slice(max(int(i.min()) - 1, 0), min(int(i.max()) + 2, n)) for i, n in zip(where, shape.shape))
+    shape = shape[crop]
+    depth = ndimage.distance_transform_edt(shape)
+    radius = np.zeros(shape.shape)
+    values = np.unique(depth[shape])  # the distances that occur (square roots of integers)
+    r = 1.0
+    top = float(values[-1]) if values.size else 0.0
+    while r <= top:
+        # a level whose centres are those of the next one is dominated by it (same centres grown
+        # further, a larger value): skip it — this saves most of the small levels, whose
+        # transforms span the whole shape
+        nxt = r * factor
+        if nxt <= top and values[np.searchsorted(values, r)] >= nxt:
+            r = nxt
+            continue
+        centres = depth >= r
+        idx = np.nonzero(centres)
+        grow = factor * r
+        pad = int(np.ceil(grow)) + 1
+        lo = [max(int(i.min()) - pad, 0) for i in idx]
+        hi = [min(int(i.max()) + pad + 1, n) for i, n in zip(idx, shape.shape)]
+        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        reached = (ndimage.distance_transform_edt(~centres[box]) <= grow) & shape[box]
+        radius[box][reached] = r  # levels rise, so the last level reaching a node is its largest
+        r = nxt
+    result[crop] = 2.0 * radius
+    return result
 
 
 def _cone_directions(normals: np.ndarray, rays: int, cone: float) -> np.ndarray:
@@ -169,26 +264,51 @@ def smooth_on_graph(values: np.ndarray, graph: tuple[np.ndarray, np.ndarray], it
 
 
 def thickness_channel(
-    solid: np.ndarray,
+    solid: np.ndarray | None,
     mask: np.ndarray,
-    normals: np.ndarray,
+    normals: np.ndarray | None,
     graph: tuple[np.ndarray, np.ndarray],
-    smoothing: int = 10,
+    smoothing: int = 20,
+    measure: str = "local",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The standardised log shape diameter at the nodes of Ω, and the diameter itself.
+    """The standardised log thickness at the nodes of Ω, and the thickness itself.
+
+    Parameters
+    ----------
+    solid : (nx, ny, nz) bool or None
+        The solid Ω encloses (:func:`volseg.creases.solid_of_shell`); None when it encloses
+        nothing (only the ``"local"`` measure works then).
+    mask : (nx, ny, nz) bool
+        Ω.
+    normals : (n, 3) float or None
+        Outward normals at the nodes of Ω (only the ``"shape-diameter"`` measure uses them).
+    graph : (rows, cols)
+        Ω's grid graph, nodes in C order.
+    smoothing : int
+        Rounds of :func:`smooth_on_graph` of the logarithm.
+    measure : {"local", "shape-diameter"}
+        :func:`local_thickness` of :func:`filled_shape` at the nodes of Ω, or
+        :func:`shape_diameter` of the solid.
 
     Returns
     -------
     channel : (n,) float
-        ``(s − mean s) / std s`` with ``s`` = :func:`smooth_on_graph` of log
-        :func:`shape_diameter` (``smoothing`` rounds): zero mean, unit RMS, so its weight
-        means the same on every shape.  The logarithm makes a change of thickness by a
-        factor count alike on thick and thin shapes.  All zeros when the thickness is
-        constant.
+        ``(s − mean s) / std s`` with ``s`` = :func:`smooth_on_graph` of the log thickness
+        (``smoothing`` rounds): zero mean, unit RMS, so its weight means the same on every
+        shape.  The logarithm makes a change of thickness by a factor count alike on thick
+        and thin shapes.  All zeros when the thickness is constant.
     diameter : (n,) float
-        The shape diameter after the smoothing (exp s), grid spacings.
+        The thickness after the smoothing (exp s), grid spacings.
     """
-    log_d = smooth_on_graph(np.log(shape_diameter(solid, mask, normals)), graph, smoothing)
+    if measure == "local":
+        raw = local_thickness(filled_shape(mask, solid))[mask]
+    elif measure == "shape-diameter":
+        if solid is None or normals is None:
+            raise ValueError("the shape diameter needs the enclosed solid and its normals")
+        raw = shape_diameter(solid, mask, normals)
+    else:
+        raise ValueError(f"unknown thickness measure {measure!r}")
+    log_d = smooth_on_graph(np.log(raw), graph, smoothing)
     spread = float(log_d.std())
     channel = (log_d - log_d.mean()) / spread if spread > 1e-12 else np.zeros_like(log_d)
     return channel, np.exp(log_d)

@@ -88,6 +88,7 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     assert refine["moved_nodes"] >= 0 and seg["seconds"] > 0
     thickness = seg["thickness"]  # two regions: Algorithm 1, eigenfunctions only
     assert thickness["enabled"] and not thickness["applied"] and "Algorithm" in thickness["reason"]
+    assert thickness["measure"] == "local" and thickness["weight"] == 3.0 and thickness["smoothing"] == 20
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

@@ -113,15 +113,23 @@ def test_auto_k_finds_the_balls_on_the_eigenfunctions_alone(chains):
         assert by_ball_accuracy(res.labels, shapes.ball_of(pts, count)) >= 0.9
 
 
-def test_auto_k_with_the_thickness_finds_the_balls_and_the_bars(chains):
+@pytest.mark.parametrize("measure, weight, smoothing, diameter", [
+    # the median over Ω is a ball's: the filled ball's diameter, 2 plus the shell's thickness
+    ("local", 3.0, 20, (2.0, 2.8)),
+    # 2 cos(0.5) ≈ 1.76 less a part of the shell's thickness
+    ("shape-diameter", 2.0, 10, (1.4, 1.9)),
+])
+def test_auto_k_with_the_thickness_finds_the_balls_and_the_bars(chains, measure, weight, smoothing, diameter):
     """Balls of radius 1 joined by bars of radius 0.25: the thickness makes every bar a part of its own."""
+    params = SegmentationParams(regions="auto", thickness_measure=measure, thickness_weight=weight,
+                                thickness_smoothing=smoothing)
     for count in (3, 4, 5):
         pts, dens, eig = chains[count]
-        res = compute_segmentation(dens, eig, SegmentationParams(regions="auto"))
+        res = compute_segmentation(dens, eig, params)
         th = res.stats["thickness"]
-        assert th["applied"] and th["weight"] == 2.0 and th["smoothing"] == 10
-        # the median over Ω is a ball's: 2 cos(0.5) ≈ 1.76 less a part of the shell's thickness
-        assert 1.4 < th["median_diameter"] < 1.9
+        assert th["applied"] and th["measure"] == measure
+        assert th["weight"] == weight and th["smoothing"] == smoothing
+        assert diameter[0] < th["median_diameter"] < diameter[1]
         assert len(res.regions) == 2 * count - 1, (count, [r["points"] for r in res.regions])
         radial = np.hypot(pts[:, 1], pts[:, 2])
         on_bar = [np.mean(radial[res.labels == r["label"]] < 0.4) for r in res.regions]
@@ -379,3 +387,17 @@ def test_segment_command_any_k_and_auto_report_coherent_parts(tmp_path):
     r = subprocess.run([sys.executable, "-m", "volseg.cli", "segment", str(sample), "-o", str(out), "--regions", "1",
                         *common], capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "regions must be an integer from 2 to 64 or 'auto'" in r.stderr
+
+
+@pytest.mark.parametrize("measure", ["local", "shape-diameter"])
+def test_thickness_is_skipped_with_a_reason_on_an_open_shell(measure):
+    """A hemisphere's shell encloses nothing: no solid, so neither measure is applied; the closed sphere has one."""
+    sphere = shapes.sphere(2500, seed=3)
+    params = SegmentationParams(regions="auto", thickness_measure=measure)
+    for points, closed in ((sphere[sphere[:, 2] > 0.1], False), (sphere, True)):
+        dens = compute_density(points)
+        eig = compute_eigen(dens, EigenParams(k=8))
+        th = compute_segmentation(dens, eig, params).stats["thickness"]
+        assert th["enabled"] and th["measure"] == measure and th["applied"] is closed
+        if not closed:
+            assert "encloses nothing" in th["reason"]

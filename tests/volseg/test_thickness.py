@@ -1,5 +1,5 @@
-"""volseg.thickness: the shape diameter of the solid a shell bounds, its smoothing and the channel the
-recursive splits append to the eigenfunctions."""
+"""volseg.thickness: the local thickness of the filled shape, the shape diameter of the solid a shell
+bounds, their smoothing and the channel the recursive splits append to the eigenfunctions."""
 
 from __future__ import annotations
 
@@ -65,10 +65,89 @@ def test_smooth_on_graph_averages_each_node_with_its_neighbours():
     np.testing.assert_allclose(T.smooth_on_graph(np.array([1.0, 2.0, 4.0]), graph, 0), [1, 2, 4])
 
 
+def _ball(radius: float, cx: float = 0.0) -> np.ndarray:
+    return np.sqrt((_x - cx) ** 2 + _y**2 + _z**2) <= radius
+
+
+@pytest.mark.parametrize("radius", [4.0, 10.0, 20.0])
+def test_local_thickness_of_a_ball_is_its_diameter_everywhere(radius):
+    """Every node of a ball lies in the ball about its centre: 2R at the centre and at the surface alike."""
+    ball = _ball(radius)
+    t = T.local_thickness(ball, level_factor=1.05)
+    inside = t[ball]
+    # the centre's distance to the nearest node outside is R to R + 1; levels round down by ≤ 5 %
+    assert inside.min() >= 2 * radius / 1.05 and inside.max() <= 2 * (radius + 1)
+    assert inside.max() - inside.min() < 1e-12  # one value on the whole ball
+    assert np.all(t[~ball] == 0)
+
+
+def test_local_thickness_of_a_slab_is_its_width_up_to_its_faces():
+    """A slab 9 nodes thick: the distance transform is 1 on its faces, the local thickness 9 + 1 throughout."""
+    slab = np.abs(_z) <= 4
+    edt_faces = 1.0
+    t = T.local_thickness(slab, level_factor=1.02)
+    assert t[slab].min() >= 10 / 1.02 and t[slab].max() <= 10.0
+    faces = slab & (np.abs(_z) == 4)
+    assert np.all(t[faces] >= 10 / 1.02) and edt_faces < t[faces].min()
+
+
+def test_local_thickness_matches_the_definition_by_brute_force():
+    """Random union of balls: 2 max{level r : some c with d(c) ≥ r has |x − c| ≤ 1.1 r}, with a k-d tree."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(7)
+    n = 26
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3).astype(float)
+    shape = np.zeros(n**3, dtype=bool)
+    for _ in range(6):
+        c, r = rng.uniform(5, n - 5, 3), rng.uniform(2, 6)
+        shape |= np.linalg.norm(g - c, axis=1) <= r
+    outside = g[~shape]
+    depth = np.zeros(n**3)
+    depth[shape] = cKDTree(outside).query(g[shape])[0]  # distance to the nearest node outside
+    expected = np.zeros(n**3)
+    r = 1.0
+    while r <= depth.max():
+        centres = g[depth >= r]
+        reached = shape & (cKDTree(centres).query(g)[0] <= 1.1 * r)
+        expected[reached] = 2 * r
+        r *= 1.1
+    got = T.local_thickness(shape.reshape(n, n, n), level_factor=1.1).ravel()
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_local_thickness_rejects_a_level_factor_of_one():
+    with pytest.raises(ValueError):
+        T.local_thickness(_ball(3.0), level_factor=1.0)
+
+
+def test_local_channel_needs_no_enclosed_solid_and_is_low_on_the_thin_part():
+    """Ω alone (an open shape: a thick ball and a thin one, nothing enclosed): the thin ball is thin."""
+    mask = _ball(12, -14) | _ball(6, 16)
+    assert C.solid_of_shell(mask) is None
+    channel, diameter = T.thickness_channel(None, mask, None, grid_graph(mask), smoothing=5)
+    big = np.stack(np.nonzero(mask), axis=1)[:, 0] < N // 2 + 2
+    assert channel[big].min() > 0 > channel[~big].max()
+    assert np.median(diameter[big]) / np.median(diameter[~big]) == pytest.approx(2.0, rel=0.08)
+    with pytest.raises(ValueError):
+        T.thickness_channel(None, mask, None, grid_graph(mask), measure="shape-diameter")
+
+
+def test_local_channel_of_shells_measures_the_filled_balls():
+    """Shells 3 spacings thick round balls of 12 and 6: the filled balls have radii about 13.5 and 7.5."""
+    mask = sphere_shell(-14, 12) | sphere_shell(16, 6)
+    solid = C.solid_of_shell(mask)
+    channel, diameter = T.thickness_channel(solid, mask, None, grid_graph(mask), smoothing=10)
+    big = np.stack(np.nonzero(mask), axis=1)[:, 0] < N // 2 + 2
+    assert channel[big].min() > 0 > channel[~big].max()
+    assert np.median(diameter[big]) / np.median(diameter[~big]) == pytest.approx(13.5 / 7.5, rel=0.08)
+
+
 def test_thickness_channel_is_standardised_and_low_on_the_thin_part():
     mask = sphere_shell(-14, 12) | sphere_shell(16, 6)
     solid, normals = _solid_and_normals(mask)
-    channel, diameter = T.thickness_channel(solid, mask, normals, grid_graph(mask), smoothing=10)
+    channel, diameter = T.thickness_channel(solid, mask, normals, grid_graph(mask), smoothing=10,
+                                            measure="shape-diameter")
     assert channel.mean() == pytest.approx(0.0, abs=1e-12) and channel.std() == pytest.approx(1.0)
     big = np.stack(np.nonzero(mask), axis=1)[:, 0] < N // 2 + 2
     # two values, log 2 apart: the standardised channel is +a on one ball and −b on the other
