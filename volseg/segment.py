@@ -1808,7 +1808,7 @@ def segment_eigenfunctions(
         ('tol', 'stable_labels', 'max_iter' for Algorithms 1/2; 'regions', 'auto' or
         'no_split' for recursive splits), ``modes`` and ``stats`` (seconds, sizes,
         ``cleanup`` = {merged_pieces, merged_points, pieces, min_points, scope, …},
-        ``refine``, ``thickness`` = {enabled, applied, weight, smoothing,
+        ``refine``, ``thickness`` = {enabled, applied, weight, smoothing, measure,
         median_diameter | reason}, ``parts``).
 
     Notes

@@ -77,8 +77,9 @@ def local_thickness(shape: np.ndarray, level_factor: float = 1.05) -> np.ndarray
     distance transform, and a node reached takes r — the bin's bottom, so the value is
     low by less than the factor f, and a node up to f r from a centre of depth r counts.
     On a ball of radius R every node lies in the ball about the centre, so the whole ball
-    has 2R (to the level factor and the grid); a slab or a rod has its own width everywhere, its ends included —
-    unlike the distance transform itself, which falls to zero at the surface.  Each
+    has 2R (to the level factor and the grid); a slab or a rod has its own width
+    everywhere, its ends included — unlike the distance transform itself, which falls to
+    zero at the surface.  Each
     level's transform runs on the bounding box of the centres grown by f r, and a level
     with the same centres as the next one is skipped (the next reaches more, with a larger
     value).  Cost (``benchmarks/bench_thickness.py``): one distance transform per level
@@ -102,7 +103,7 @@ def local_thickness(shape: np.ndarray, level_factor: float = 1.05) -> np.ndarray
     radius = np.zeros(shape.shape)
     values = np.unique(depth[shape])  # the distances that occur (square roots of integers)
     r = 1.0
-    top = float(values[-1]) if values.size else 0.0
+    top = float(values[-1])
     while r <= top:
         # a level whose centres are those of the next one is dominated by it (same centres grown
         # further, a larger value): skip it — this saves most of the small levels, whose
