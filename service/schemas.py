@@ -189,10 +189,12 @@ class Segmentation(BaseModel):
     cleanup: dict = Field(description="The coherent-parts clean-up: enabled, merged_pieces, merged_points, "
                           "min_points, knn, … (docs/method.md §7).")
     refine: dict = Field(description="Boundaries on creases: enabled, applied (false with a reason when Ω "
-                         "encloses nothing), pairs, moved_nodes, hops (docs/method.md §7).")
+                         "encloses nothing and open_shell is 'skip'), enclosed (whether Ω's shell enclosed a "
+                         "solid), pairs, moved_nodes, hops (docs/method.md §7).")
     thickness: dict = Field(description="The thickness channel of recursive splits: enabled, applied (false "
-                            "with a reason for Algorithms 1 and 2 and when Ω encloses nothing), weight, smoothing, "
-                            "measure, median_diameter (model units) (docs/method.md §6).")
+                            "with a reason for Algorithms 1 and 2, and when Ω encloses nothing and open_shell is "
+                            "'skip' or the measure is the shape diameter), weight, smoothing, measure, "
+                            "open_shell, enclosed, median_diameter (model units) (docs/method.md §6).")
     seconds: float = Field(ge=0, description="Time of the segmentation stage.")
 
 

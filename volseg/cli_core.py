@@ -114,9 +114,16 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> Non
                    help="leave the boundaries where the solver put them (no move onto concave creases)")
     g.add_argument("--refine-hops", type=int, default=s.refine_hops,
                    help="boundaries on creases: how far (grid spacings) a boundary may move")
+    g.add_argument("--refine-convex-weight", type=float, default=s.refine_convex_weight,
+                   help="boundaries on creases: η of a convex crease in the angular distance (1 = as a concave "
+                        "one, 0 = only concave creases draw the cut)")
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
                    help="recursive splits: weight of the thickness channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
+    g.add_argument("--open-shell", choices=["skip", "as-filled"], default=s.open_shell,
+                   help="when the shell encloses nothing: do without the thickness channel and the refinement "
+                        "('skip'), or take Ω itself as the filled shape for both ('as-filled': better on noisy "
+                        "thin walls, worse on open scans)")
     g.add_argument("--thickness-measure", choices=["local", "shape-diameter"], default=s.thickness_measure,
                    help="recursive splits: the local thickness of the filled shape (the largest inscribed ball "
                         "containing the node) or the shape diameter of the enclosed solid (a cone of inward rays)")
@@ -161,8 +168,9 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               refine=not a.no_refine, refine_hops=a.refine_hops,
+                              refine_convex_weight=a.refine_convex_weight,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
-                              thickness_measure=a.thickness_measure,
+                              thickness_measure=a.thickness_measure, open_shell=a.open_shell,
                               cleanup_scope=a.cleanup_scope,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)

@@ -8,7 +8,7 @@ across a crease, larger across a concave one — gives
 
 * :func:`crease_capacities`: the cost of cutting each edge of a neighbourhood graph, low
   across concave creases (the boundary refinement of :mod:`volseg.segment`, on the grid graph
-  of Ω with the normals of :func:`solid_normals`), and
+  of Ω with the normals of :func:`solid_normals` of the filled shape), and
 * :func:`crease_conductivity`: a conductivity per point, low on concave creases, that the
   eigen stage can put into the stiffness (``EigenParams.conductivity = 'crease'``).
 
@@ -89,6 +89,9 @@ def solid_normals(solid: np.ndarray, mask: np.ndarray, sigma: float = 1.0) -> np
     The indicator of the solid smoothed by a Gaussian of ``sigma`` grid spacings is smooth
     across Ω's thickness, so every node of the shell gets the normal of the nearby surface;
     noise in the points reaches it only through Ω, which the density already smooths.
+    ``solid`` is any closed body on the grid: the solid the shell bounds (the shape
+    diameter's rays) or the filled shape Ω ∪ solid (the boundary refinement: its surface
+    follows thin parts the shell fills, where the solid stops short).
     """
     from scipy import ndimage
 

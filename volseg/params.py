@@ -271,7 +271,7 @@ class SegmentationParams(_Model):
         description="Recursive splits: weight of the thickness channel appended to F — the standardised "
         "logarithm of the thickness at the nodes of Ω (thickness_measure), smoothed on the grid graph, so "
         "that cuts go where the thickness changes and a body of one thickness stays whole.  0 = "
-        "eigenfunctions only; skipped when the shell encloses nothing.  See docs/method.md §6.",
+        "eigenfunctions only; when the shell encloses nothing see open_shell.  See docs/method.md §6.",
     )
     thickness_measure: Literal["local", "shape-diameter"] = Field(
         "local",
@@ -282,6 +282,14 @@ class SegmentationParams(_Model):
     )
     thickness_smoothing: int = Field(
         20, ge=0, le=500, description="Rounds of neighbour averaging of the log thickness on Ω's grid graph."
+    )
+    open_shell: Literal["skip", "as-filled"] = Field(
+        "skip",
+        description="When Ω's shell encloses nothing (an open scan, or thin walls the shell fills, as under "
+        "noise): 'skip' = no thickness channel and no refinement; 'as-filled' = Ω itself is the filled "
+        "shape — the local thickness and the refinement's normals are Ω's: better on noisy thin-walled "
+        "shapes, worse on open ones (the shape diameter needs an enclosed solid and is skipped either "
+        "way).  See docs/method.md §6–7.",
     )
     cleanup: bool = Field(
         True,
@@ -307,18 +315,19 @@ class SegmentationParams(_Model):
         True,
         description="Boundaries on creases: before the labels go to the points, every boundary between two "
         "regions moves to the minimum cut of the grid graph of Ω within refine_hops grid edges of it, with "
-        "capacities that are small across concave creases (normals of the solid Ω's closed shell bounds; "
-        "skipped when the shell encloses nothing).  See docs/method.md §7.",
+        "capacities that are small across concave creases (normals of the filled shape, Ω with the solid its "
+        "closed shell bounds; when it encloses nothing see open_shell).  See docs/method.md §7.",
     )
     refine_hops: int = Field(
         4, ge=1, le=50, description="Width of the band a boundary may move in, in grid edges (spacings)."
     )
     refine_convex_weight: float = Field(
-        0.2,
+        0.0,
         ge=0,
         le=1,
         description="η of a convex crease in the angular distance η(1 − n_i·n_j) of the refinement (1 for a "
-        "concave one): lower makes cuts along convex creases dearer relative to concave ones.",
+        "concave one): lower makes cuts along convex creases dearer relative to concave ones; 0 (the default) "
+        "lets only concave creases draw a cut (the minima rule).",
     )
     mu: float = Field(
         10.0,
@@ -446,7 +455,7 @@ def stage_key(*parts: str) -> str:
 #: code changes a stage's results for the same parameters, so that stores and caches made
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
-STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "4"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "5"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

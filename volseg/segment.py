@@ -53,7 +53,7 @@ import scipy.sparse as sp
 from .creases import crease_capacities, solid_normals, solid_of_shell
 from .errors import InputError, NumericalError
 from .params import SegmentationParams
-from .thickness import thickness_channel
+from .thickness import filled_shape, thickness_channel
 
 log = logging.getLogger(__name__)
 
@@ -1461,18 +1461,34 @@ class _StageContext:
 
     @cached_property
     def normals(self) -> np.ndarray | None:
-        """:func:`solid_normals` at the nodes of Ω (C order); None when Ω encloses no solid."""
+        """:func:`solid_normals` of the solid at the nodes of Ω (C order), for the shape diameter's rays; None
+        when Ω encloses no solid."""
         return None if self.solid is None else solid_normals(self.solid, self.mask)
 
-    def thickness(self, smoothing: int, measure: str = "local") -> tuple[np.ndarray, np.ndarray] | None:
-        """:func:`thickness_channel` of Ω (C order) and the thickness; None when Ω encloses no solid.
+    @cached_property
+    def crease_normals(self) -> np.ndarray:
+        """:func:`solid_normals` of the filled shape (Ω ∪ solid; Ω alone when it encloses nothing) at the
+        nodes of Ω (C order).
 
-        Both measures need the enclosed solid: the local thickness of an open shell (Ω alone)
-        measures the shell, not the shape, and made the benchmark worse (docs/method.md §6).
+        Not the solid's own: where the shell fills a thin part (a leg, a finger) the solid stops
+        short of it, its normals there point back at the body along the part's axis and the
+        concave crease where the part joins the body is lost; the filled shape's surface is the
+        shape's, thin parts included (docs/method.md §7).
         """
-        key = (int(smoothing), measure)
+        return solid_normals(filled_shape(self.mask, self.solid), self.mask)
+
+    def thickness(self, smoothing: int, measure: str = "local",
+                  open_shell: str = "skip") -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`thickness_channel` of Ω (C order) and the thickness; None when there is nothing to measure.
+
+        When Ω encloses no solid the local thickness is Ω's own with ``open_shell="as-filled"``
+        (thin walls the noisy shell fills are then measured as the filled parts they are; on an
+        open scan it is the shell's), and None with ``"skip"``; the shape diameter needs the
+        enclosed solid for its rays and is None either way.
+        """
+        key = (int(smoothing), measure, open_shell)
         if key not in self._thickness:
-            if self.solid is None:
+            if self.solid is None and (measure == "shape-diameter" or open_shell == "skip"):
                 self._thickness[key] = None
             else:
                 normals = self.normals if measure == "shape-diameter" else None
@@ -1480,20 +1496,23 @@ class _StageContext:
                                                          int(smoothing), measure)
         return self._thickness[key]
 
-    def crease_capacities(self, convex_weight: float) -> np.ndarray | None:
-        """:func:`crease_capacities` of the node graph, normals of the solid; None when Ω encloses none."""
+    def crease_capacities(self, convex_weight: float, open_shell: str = "skip") -> np.ndarray | None:
+        """:func:`crease_capacities` of the node graph with :attr:`crease_normals`; None when Ω encloses no
+        solid and ``open_shell`` is ``"skip"``."""
+        if self.solid is None and open_shell == "skip":
+            return None
         key = float(convex_weight)
         if key not in self._capacities:
             coords = self.eig.grid.node_coordinates(np.flatnonzero(self.mask.ravel()))
-            self._capacities[key] = None if self.normals is None else crease_capacities(
-                coords, self.normals, self.node_graph, convex_weight)
+            self._capacities[key] = crease_capacities(coords, self.crease_normals, self.node_graph, convex_weight)
         return self._capacities[key]
 
 
 def _thickness_stats(params: SegmentationParams, reason: str | None = None) -> dict:
     """The ``stats.thickness`` entry before anything was applied (with ``reason``: why it was not)."""
     info = {"enabled": params.thickness_weight > 0, "applied": False, "weight": float(params.thickness_weight),
-            "smoothing": int(params.thickness_smoothing), "measure": params.thickness_measure}
+            "smoothing": int(params.thickness_smoothing), "measure": params.thickness_measure,
+            "open_shell": params.open_shell}
     if reason is not None:
         info["reason"] = reason
     return info
@@ -1505,9 +1524,12 @@ def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.nd
     if not info["enabled"]:
         return feats, info
     t0 = time.perf_counter()
-    found = ctx.thickness(params.thickness_smoothing, params.thickness_measure)
+    found = ctx.thickness(params.thickness_smoothing, params.thickness_measure, params.open_shell)
+    info["enclosed"] = ctx.solid is not None
     if found is None:
-        info["reason"] = "the shell encloses nothing (no solid to measure)"
+        info["reason"] = ("the shell encloses nothing (no solid for the shape diameter's rays)"
+                          if params.thickness_measure == "shape-diameter" else
+                          "the shell encloses nothing (open_shell = 'skip')")
         return feats, info
     channel, diameter = found
     spacing = float(ctx.eig.grid.spacing)
@@ -1533,9 +1555,10 @@ def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray
             "hops": int(params.refine_hops)}
     if not params.refine or labels.max(initial=0) < 1:
         return labels, info
-    capacities = ctx.crease_capacities(params.refine_convex_weight)
+    info["enclosed"] = ctx.solid is not None
+    capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
     if capacities is None:
-        info["reason"] = "the shell encloses nothing (no inside to orient the normals)"
+        info["reason"] = "the shell encloses nothing (open_shell = 'skip')"
         return labels, info
     refined, moved = refine_boundaries(labels, ctx.node_graph, capacities, params.refine_hops)
     refined, _ = _renumber(refined)

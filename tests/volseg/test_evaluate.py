@@ -389,15 +389,32 @@ def test_segment_command_any_k_and_auto_report_coherent_parts(tmp_path):
     assert r.returncode == 2 and "regions must be an integer from 2 to 64 or 'auto'" in r.stderr
 
 
-@pytest.mark.parametrize("measure", ["local", "shape-diameter"])
-def test_thickness_is_skipped_with_a_reason_on_an_open_shell(measure):
-    """A hemisphere's shell encloses nothing: no solid, so neither measure is applied; the closed sphere has one."""
+@pytest.mark.parametrize("measure,open_shell", [("local", "as-filled"), ("local", "skip"),
+                                                ("shape-diameter", "as-filled")])
+def test_open_shell_thickness_and_refinement(measure, open_shell):
+    """A hemisphere's shell encloses nothing.  With open_shell 'as-filled' Ω itself is the filled shape: the
+    local thickness is the shell's (a few spacings, against the closed sphere's 2R = 2) and the refinement
+    runs on Ω's normals; with 'skip' both are left out with a reason; the shape diameter needs an
+    enclosed solid for its rays either way.  The closed sphere encloses one and gets both."""
     sphere = shapes.sphere(2500, seed=3)
-    params = SegmentationParams(regions="auto", thickness_measure=measure)
+    params = SegmentationParams(regions="auto", thickness_measure=measure, open_shell=open_shell)
     for points, closed in ((sphere[sphere[:, 2] > 0.1], False), (sphere, True)):
         dens = compute_density(points)
         eig = compute_eigen(dens, EigenParams(k=8))
-        th = compute_segmentation(dens, eig, params).stats["thickness"]
-        assert th["enabled"] and th["measure"] == measure and th["applied"] is closed
-        if not closed:
+        stats = compute_segmentation(dens, eig, params).stats
+        th, rf = stats["thickness"], stats["refine"]
+        assert th["enabled"] and th["measure"] == measure and th["open_shell"] == open_shell
+        assert th["enclosed"] is closed
+        uses_omega = measure == "local" and open_shell == "as-filled"
+        assert th["applied"] is (closed or uses_omega)
+        if closed and measure == "local":
+            assert 1.8 < th["median_diameter"] < 2.2
+        elif uses_omega:
+            spacing = float(eig.grid.spacing)
+            assert th["median_diameter"] < 8 * spacing < 0.7  # the shell's thickness, not the shape's
+        elif not closed:
             assert "encloses nothing" in th["reason"]
+        if stats["regions_found"] > 1:
+            assert rf["applied"] is (closed or open_shell == "as-filled")
+            if not rf["applied"]:
+                assert "encloses nothing" in rf["reason"]

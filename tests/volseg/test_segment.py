@@ -611,6 +611,29 @@ def test_refine_leaves_a_cut_on_the_crease_and_is_reported(two_balls_shell):
     assert info["pairs"] == 0 and np.array_equal(same, lone)
 
 
+@pytest.mark.parametrize("start_x", [-0.35, -0.3, -0.25])
+def test_refine_finds_the_crease_of_a_thin_part_with_the_filled_shapes_normals(dumbbell_pipeline, start_x):
+    """The dumbbell's neck (radius 0.25, 2.5 grid spacings) is mostly filled by the shell, so the solid
+    stops short of it and its normals there point along the neck: no crease where the neck meets
+    a ball.  The filled shape's normals (what the refinement uses) see it."""
+    from volseg import creases as C
+
+    pts, dens, eig = dumbbell_pipeline
+    ctx = S._StageContext(dens, eig)
+    xyz = eig.grid.node_coordinates(np.flatnonzero(ctx.mask.ravel()))
+    rows, cols = ctx.node_graph
+    start = (xyz[:, 0] > start_x).astype(np.int64)  # a cut across the neck, 0.2–0.3 off the left junction
+
+    def cut_x(capacities):
+        labels, _ = S.refine_boundaries(start, ctx.node_graph, capacities, hops=6)
+        return np.median(xyz[np.unique(rows[labels[rows] != labels[cols]]), 0])
+
+    params = SegmentationParams()
+    assert np.abs(cut_x(ctx.crease_capacities(params.refine_convex_weight)) + JUNCTION) < 0.05
+    solid_only = C.crease_capacities(xyz, ctx.normals, ctx.node_graph, params.refine_convex_weight)
+    assert np.abs(cut_x(solid_only) + JUNCTION) > 0.15  # the solid's normals: the cut stays on the neck
+
+
 def test_grid_graph_of_a_box_and_of_a_shell():
     box = np.zeros((6, 7, 8), dtype=bool)
     box[1:4, 1:5, 1:7] = True  # 3 × 4 × 6 nodes
