@@ -95,6 +95,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             port=settings.port,
             log_level=settings.log_level.lower(),
             proxy_headers=True,
+            timeout_keep_alive=settings.keep_alive_seconds,
             timeout_graceful_shutdown=10,
         )
         server = uvicorn.Server(config)

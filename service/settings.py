@@ -54,6 +54,14 @@ class Settings(BaseSettings):
     # ------------------------------------------------------------------ HTTP
     host: str = Field("127.0.0.1", description="Address `volseg serve` binds the HTTP API to.")
     port: int = Field(8000, ge=0, le=65535, description="Port of the HTTP API.")
+    keep_alive_seconds: int = Field(
+        75,
+        ge=1,
+        le=3600,
+        description="How long the HTTP API keeps an idle keep-alive connection open.  Longer than a client's "
+        "poll interval and a proxy's idle timeout, so that neither sends a request on a connection the "
+        "server is closing at that moment (uvicorn's own 5 s raced clients that poll every 5 s).",
+    )
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="Origins allowed by CORS, comma-separated (e.g. `http://localhost:5173`); empty = "

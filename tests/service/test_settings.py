@@ -30,3 +30,31 @@ def test_env_and_validation(monkeypatch):
         Settings(visibility_timeout=100)  # shorter than the eigensolve hard limit
     with pytest.raises(ValidationError):
         Settings(density_soft_time_limit=700)  # above the hard limit
+
+
+def _get_healthz(sock) -> bytes:
+    sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(4096)
+        if not chunk:  # the server closed the connection
+            return data
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    length = int(next(v for k, v in (line.split(b":", 1) for line in head.split(b"\r\n")[1:])
+                      if k.strip().lower() == b"content-length"))
+    while len(body) < length:
+        body += sock.recv(4096)
+    return head
+
+
+def test_idle_keep_alive_connection_outlives_a_five_second_poll(service):
+    """A client polling every 6 s reuses its connection: the server keeps it open (VOLSEG_KEEP_ALIVE_SECONDS,
+    75 s), not uvicorn's 5 s, which closed it under clients polling at about that rate."""
+    import socket
+    import time
+
+    with socket.create_connection(("127.0.0.1", service.port), timeout=10) as sock:
+        assert _get_healthz(sock).startswith(b"HTTP/1.1 200")
+        time.sleep(6)
+        assert _get_healthz(sock).startswith(b"HTTP/1.1 200")
