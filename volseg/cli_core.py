@@ -333,7 +333,7 @@ def cmd_segment(a) -> int:
     th = seg.stats.get("thickness", {})
     features = f"modes {seg.modes}"
     if th.get("applied"):
-        features += (f" + thickness ({th.get('measure', 'local')}, weight {th['weight']:g}, "
+        features += (f" + thickness ({th['measure']}, weight {th['weight']:g}, "
                      f"median {th['median_diameter']:.3g})")
     elif th.get("enabled") and th.get("reason"):
         features += f" (no thickness: {th['reason']})"

@@ -1435,7 +1435,7 @@ class _StageContext:
         self.k = int(eig.node_values.shape[1])
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._capacities: dict[float, np.ndarray | None] = {}
-        self._thickness: dict[tuple[int, str], tuple[np.ndarray, np.ndarray] | None] = {}
+        self._thickness: dict[tuple[int, str, str], tuple[np.ndarray, np.ndarray] | None] = {}
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]

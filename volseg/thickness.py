@@ -16,8 +16,9 @@ whole and a cut at a change of thickness worth more.
   measures the thin parts the shell fills (thin walls, and under noise thin legs) as the
   shell's thickness there, where the shape diameter's rays find no solid of their own: noise
   thickens the filled shape a little everywhere instead of removing the inside of thin parts.
-  The segmentation uses it only where the shell encloses a solid (on an open shell, Ω alone,
-  it measures the shell, not the shape, and made the benchmark worse);
+  Where the shell encloses no solid the segmentation skips it by default (on an open shell,
+  Ω alone, it measures the shell, not the shape, and made the benchmark worse);
+  ``SegmentationParams.open_shell = "as-filled"`` measures Ω itself there;
 * :func:`shape_diameter` (``"shape-diameter"``) — per node of Ω, the median length of the
   chords a cone of rays around the inward normal cuts from the solid
   (:func:`volseg.creases.solid_of_shell`, normals :func:`volseg.creases.solid_normals`), in
