@@ -23,6 +23,13 @@ Protocols (``docs/psb_metrics.md`` §5):
 * ``by-segmentation`` — for each human segmentation j, K = its number of segments and
   the segmentation with that K is compared with segmentation j only.
 
+Every K of a model comes from one hierarchy of recursive splits
+(``SegmentationParams.algorithm = "recursive"``, :data:`BENCHMARK_SEGMENTATION`), K = 2
+and 4 included: the paper's Algorithms 1 and 2, the default of ``volseg segment`` and the
+service for those K, see the eigenfunctions only (no thickness channel), score worse on
+four of the five by-segmentation averages and can leave a phase empty (docs/evaluation.md);
+``volseg evaluate --algorithm paper`` measures them.
+
 Per model the values are averaged over the comparisons (CD skipped where undefined),
 then over models (plain mean) and per category.  :func:`result_table` prints them like
 the paper's Table 3, :func:`run_benchmark` returns everything as a JSON-able dict, and
@@ -253,6 +260,12 @@ class StageCache:
 # ----------------------------------------------------------------------------- configuration
 
 
+#: The segmentation the benchmark runs: the defaults, but recursive splits for K = 2 and 4
+#: too, so that every K of the by-segmentation protocol comes from the one hierarchy that
+#: also picks the automatic K (see the module docstring).
+BENCHMARK_SEGMENTATION = SegmentationParams(regions="auto", algorithm="recursive")
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     """What one benchmark run does to every model.
@@ -262,7 +275,8 @@ class BenchmarkConfig:
     density, grid, eigen : the stage parameters (``eigen.method`` selects the
         volumetric method or the surface baseline).
     segmentation : SegmentationParams
-        Everything but ``regions``, which the protocols set.
+        Everything but ``regions``, which the protocols set (default
+        :data:`BENCHMARK_SEGMENTATION`: recursive splits for every K).
     protocols : tuple of str
         Any of :data:`PROTOCOLS`.
     noise : float
@@ -281,7 +295,7 @@ class BenchmarkConfig:
     density: DensityParams = DensityParams()
     grid: GridParams = GridParams(spacing_factor=BENCHMARK_SPACING_FACTOR)
     eigen: EigenParams = EigenParams(k=BENCHMARK_K, solver=_benchmark_solver())
-    segmentation: SegmentationParams = SegmentationParams(regions="auto")
+    segmentation: SegmentationParams = BENCHMARK_SEGMENTATION
     protocols: tuple = PROTOCOLS
     noise: float = 0.0
     seed: int = 0
@@ -654,6 +668,8 @@ def _result_rows(result: dict) -> list[tuple[str, dict]]:
         extra = ""
         if proto == "auto" and entry["all"].get("mean_regions") is not None:
             extra = f", mean K {entry['all']['mean_regions']:.1f}"
+        if proto == "by-segmentation" and result["config"]["segmentation"].get("algorithm") == "paper":
+            extra = ", Algorithms 1/2 for K = 2, 4"  # not the benchmark's hierarchy for those K
         rows.append((f"volseg {method}, {proto}{suffix}{extra}", entry["all"]))
     return rows
 
@@ -915,4 +931,5 @@ def register(sub) -> None:
     p.add_argument("--no-categories", action="store_true", help="with --table: no per-category table")
     add_conductivity_options(p.add_argument_group("operator (volumetric method)"))
     add_segment_options(p, regions=False)
-    p.set_defaults(func=cmd_evaluate)
+    # the benchmark's hierarchy for every K (BENCHMARK_SEGMENTATION); --algorithm paper for Algorithms 1 and 2
+    p.set_defaults(func=cmd_evaluate, algorithm=BENCHMARK_SEGMENTATION.algorithm)

@@ -231,7 +231,9 @@ class SegmentationParams(_Model):
     algorithm: Literal["paper", "recursive"] = Field(
         "paper",
         description="'paper': 2 regions by Algorithm 1, 4 by Algorithm 2, every other K (and 'auto') by "
-        "recursive two-region splits; 'recursive': recursive splits for every K.",
+        "recursive two-region splits; 'recursive': recursive splits for every K (with the thickness channel, "
+        "which Algorithms 1 and 2 do not use; better on four of the five by-segmentation averages of the "
+        "benchmark, docs/evaluation.md).",
     )
     max_regions: int = Field(
         12, ge=2, le=MAX_REGIONS, description="With regions = 'auto': at most this many regions."

@@ -348,13 +348,43 @@ def test_evaluate_takes_the_segment_commands_options(glasses_and_hand, tmp_path)
     recorded = SegmentationParams(**json.loads(out.read_text())["config"]["segmentation"])
     parser = argparse.ArgumentParser()
     cli_core.add_segment_options(parser)
-    expected = cli_core.segment_params(parser.parse_args(["--regions", "auto", *options]))
-    assert recorded == expected
+    # the one default that differs: the benchmark runs recursive splits for every K (BENCHMARK_SEGMENTATION)
+    expected = cli_core.segment_params(parser.parse_args(["--regions", "auto", "--algorithm", "recursive", *options]))
+    assert recorded == expected and recorded.algorithm == "recursive"
     assert recorded.modes == [1, 2, 3] and recorded.mode_weighting == "none" and recorded.mu == 5.0
     assert recorded.thickness_weight == 0.5 and recorded.thickness_smoothing == 3 and recorded.cleanup_scope == "all"
     assert recorded != SegmentationParams(regions="auto")
     doc = json.loads(out.read_text())
     assert doc["models"][0]["auto"]["modes"] == [1, 2, 3]
+
+
+def test_by_segmentation_gets_every_human_k_from_the_hierarchy(tmp_path, capsys):
+    """The benchmark's K = 4 comes from the recursive hierarchy: on Bearing 353 (13 human segmentations, all
+    of 4 segments) the paper's Algorithm 2 leaves a phase empty and returns 3 regions."""
+    from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, evaluate_model, load_models
+    from volseg.cli import main
+
+    psb = shared_path("psb")
+    model = load_models(psb, ["353"])[0]
+    assert set(model.human_segment_counts) == {4}
+    cache = StageCache(tmp_path / "cache")
+    default = evaluate_model(model, BenchmarkConfig(protocols=("by-segmentation",)), cache)
+    assert [(r["K"], r["regions"]) for r in default["by-segmentation"]["requests"]] == [(4, 4)]
+    paper = BenchmarkConfig(protocols=("by-segmentation",),
+                            segmentation=BENCHMARK_SEGMENTATION.model_copy(update={"algorithm": "paper"}))
+    literal = evaluate_model(model, paper, cache)
+    assert [(r["K"], r["regions"]) for r in literal["by-segmentation"]["requests"]] == [(4, 3)]
+    # the command line's default is the benchmark's, and --algorithm paper selects Algorithms 1 and 2
+    for extra, algorithm in (([], "recursive"), (["--algorithm", "paper"], "paper")):
+        out = tmp_path / f"{algorithm}.json"
+        assert main(["evaluate", "--psb", str(psb), "--models", "353", "--protocol", "by-segmentation",
+                     "--cache-dir", str(tmp_path / "cache"), "-o", str(out), *extra]) == 0
+        doc = json.loads(out.read_text())
+        assert doc["config"]["segmentation"]["algorithm"] == algorithm
+        regions = doc["models"][0]["by-segmentation"]["requests"][0]["regions"]
+        assert regions == (4 if algorithm == "recursive" else 3)
+        # the printed table says when K = 2 and 4 were not the hierarchy's
+        assert ("Algorithms 1/2 for K = 2, 4" in capsys.readouterr().out) == (algorithm == "paper")
 
 
 def test_surface_method_on_a_benchmark_model(glasses_and_hand):
