@@ -86,10 +86,14 @@ def add_conductivity_options(g) -> None:
                    help="with --conductivity crease: the smallest κ")
 
 
-def add_segment_options(p: argparse.ArgumentParser, regions: bool = True) -> None:
-    """The segmentation options (``volseg segment``; ``volseg evaluate`` without ``--regions``, which its protocols set)."""
+def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
+                        defaults: SegmentationParams | None = None) -> None:
+    """The segmentation options (``volseg segment``; ``volseg evaluate`` without ``--regions``, which its protocols set).
+
+    Their defaults are those of ``defaults`` (``SegmentationParams()`` when None).
+    """
     g = p.add_argument_group("segmentation (paper §4)")
-    s = SegmentationParams()
+    s = defaults if defaults is not None else SegmentationParams()
     if regions:
         g.add_argument("--regions", type=_regions_arg, default=s.regions,
                        help="number of regions: an integer ≥ 2 (2 and 4 run the paper's Algorithms 1 and 2, "

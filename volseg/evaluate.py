@@ -930,6 +930,6 @@ def register(sub) -> None:
                    help="print the table of earlier results (-o files) side by side instead of running")
     p.add_argument("--no-categories", action="store_true", help="with --table: no per-category table")
     add_conductivity_options(p.add_argument_group("operator (volumetric method)"))
-    add_segment_options(p, regions=False)
-    # the benchmark's hierarchy for every K (BENCHMARK_SEGMENTATION); --algorithm paper for Algorithms 1 and 2
-    p.set_defaults(func=cmd_evaluate, algorithm=BENCHMARK_SEGMENTATION.algorithm)
+    # the benchmark's segmentation (the hierarchy for every K); --algorithm paper for Algorithms 1 and 2
+    add_segment_options(p, regions=False, defaults=BENCHMARK_SEGMENTATION)
+    p.set_defaults(func=cmd_evaluate)
