@@ -160,7 +160,9 @@ def test_a_stage_that_keeps_crashing_fails_after_bounded_attempts(tmp_path, brok
     w = live.LiveWorker(tmp_path / "w", broker_url, concurrency=1, VOLSEG_STAGE_RETRIES="1", **FAST).start()
     try:
         svc = _services(w.env)
-        rec = _submit(svc, seed=503)
+        # the finer grid keeps each eigensolve attempt running for seconds, so that the kill always
+        # lands before the attempt could finish between two polls (it once did, on a loaded machine)
+        rec = _submit(svc, seed=503, spec=dict(SLOW_SPEC, grid={"spacing_factor": 0.7}))
         kills = 0
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline:
