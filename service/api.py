@@ -899,7 +899,7 @@ def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json"
     operation_id="get_segmentation",
     response_model=S.Segmentation,
     tags=["results"],
-    summary="Regions, modes and what the clean-up, the crease refinement and the thickness channel did",
+    summary="Regions, modes and what the clean-up, the crease refinement, the thickness channel and the part merge did",
     responses=_problems(404, 409, 422, 503),
 )
 def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
@@ -916,6 +916,7 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
         "cleanup": stats["cleanup"],
         "refine": stats.get("refine", {"enabled": False, "applied": False}),
         "thickness": stats.get("thickness", {"enabled": False, "applied": False}),
+        "part_merge": stats.get("part_merge", {"enabled": False, "applied": False, "merged": 0}),
         "seconds": stats["seconds"],
     }
 

@@ -195,6 +195,10 @@ class Segmentation(BaseModel):
                             "with a reason for Algorithms 1 and 2, and when Ω encloses nothing and open_shell is "
                             "'skip' or the measure is the shape diameter), weight, smoothing, measure, "
                             "open_shell, enclosed, median_diameter (model units) (docs/method.md §6).")
+    part_merge: dict = Field(description="Regions merged across boundaries that are no part boundary (regions "
+                             "'auto' only): enabled, applied (false with a reason when Ω encloses nothing and "
+                             "open_shell is 'skip'), merged (pairs), pairs (capacity, thickness_ratio, width of "
+                             "each) (docs/method.md §7).")
     seconds: float = Field(ge=0, description="Time of the segmentation stage.")
 
 

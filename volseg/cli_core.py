@@ -121,6 +121,15 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
     g.add_argument("--refine-convex-weight", type=float, default=s.refine_convex_weight,
                    help="boundaries on creases: η of a convex crease in the angular distance (1 = as a concave "
                         "one, 0 = only concave creases draw the cut)")
+    g.add_argument("--no-part-merge", action="store_true",
+                   help="with --regions auto: keep every region the splits made (no merge across boundaries "
+                        "that lie on no concave crease, between regions of one thickness, across a body)")
+    g.add_argument("--part-merge-crease", type=float, default=s.part_merge_crease,
+                   help="part merge: mean crease capacity above which a boundary lies on no concave crease")
+    g.add_argument("--part-merge-thickness-ratio", type=float, default=s.part_merge_thickness_ratio,
+                   help="part merge: regions whose median thicknesses differ by less than this factor are alike")
+    g.add_argument("--part-merge-width", type=float, default=s.part_merge_width,
+                   help="part merge: least boundary length over √(area of the larger region)")
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
                    help="recursive splits: weight of the thickness channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
@@ -173,6 +182,9 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
                               refine=not a.no_refine, refine_hops=a.refine_hops,
                               refine_convex_weight=a.refine_convex_weight,
+                              part_merge=not a.no_part_merge, part_merge_crease=a.part_merge_crease,
+                              part_merge_thickness_ratio=a.part_merge_thickness_ratio,
+                              part_merge_width=a.part_merge_width,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
                               thickness_measure=a.thickness_measure, open_shell=a.open_shell,
                               cleanup_scope=a.cleanup_scope,
@@ -334,6 +346,10 @@ def cmd_segment(a) -> int:
         coherent += f"; {rf.get('moved_nodes', 0)} nodes moved onto creases across {n_b} boundar{'y' if n_b == 1 else 'ies'}"
     elif rf.get("enabled"):
         coherent += f"; boundaries not refined: {rf.get('reason', 'one region')}"
+    pm = seg.stats.get("part_merge", {})
+    if pm.get("applied") and pm.get("merged"):
+        n_m = pm["merged"]
+        coherent += f"; {n_m} pair{'' if n_m == 1 else 's'} of regions merged across plain boundaries"
     th = seg.stats.get("thickness", {})
     features = f"modes {seg.modes}"
     if th.get("applied"):

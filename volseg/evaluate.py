@@ -489,6 +489,7 @@ def evaluate_model(
             "cleanup": res.stats["cleanup"],
             "refine": res.stats["refine"],
             "thickness": res.stats["thickness"],
+            "part_merge": res.stats["part_merge"],
         }
     if "by-segmentation" in config.protocols:
         rows, per_seg = [], []

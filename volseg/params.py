@@ -331,6 +331,31 @@ class SegmentationParams(_Model):
         "concave one): lower makes cuts along convex creases dearer relative to concave ones; 0 (the default) "
         "lets only concave creases draw a cut (the minima rule).",
     )
+    part_merge: bool = Field(
+        True,
+        description="With regions = 'auto', after the refinement: merge two adjacent regions when their "
+        "boundary is no part boundary — it lies on no concave crease (mean crease capacity above "
+        "part_merge_crease), the two are alike in thickness (ratio of their median local thicknesses below "
+        "part_merge_thickness_ratio) and it is wide (length ≥ part_merge_width × √(area of the larger "
+        "region)): a cut across one body, which the eigenfunctions make and people do not.  Each region "
+        "merges at most once.  Needs the refinement's normals and the local thickness, so it is skipped "
+        "when the shell encloses nothing and open_shell = 'skip'.  See docs/method.md §7.",
+    )
+    part_merge_crease: float = Field(
+        0.6, gt=0, le=1,
+        description="Part merge: a boundary whose mean crease capacity (1 on a plane, about 0.2 across a "
+        "concave right angle) is above this lies on no concave crease.",
+    )
+    part_merge_thickness_ratio: float = Field(
+        1.5, ge=1, le=100,
+        description="Part merge: two regions whose median local thicknesses differ by less than this factor "
+        "are alike in thickness.",
+    )
+    part_merge_width: float = Field(
+        0.5, ge=0, le=100,
+        description="Part merge: a boundary at least this many times the square root of the larger region's "
+        "area long is a cut across a body (about 2.5 for a sphere cut in half; a neck is far below).",
+    )
     mu: float = Field(
         10.0,
         gt=0,

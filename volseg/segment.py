@@ -16,6 +16,9 @@ split_bregman_four_phase
     Algorithm 2 on given features, mask and φ.
 initial_labels
     The initial partition: signs of the modes or k-means of F.
+refine_boundaries, merge_non_part_boundaries
+    Boundaries moved onto concave creases; regions merged across boundaries that are
+    no part boundary (automatic K).
 segment_eigenfunctions
     The pipeline's segmentation stage: modes → features → algorithm → labels of
     the grid nodes and of the input points (``SegmentationResult``).
@@ -64,6 +67,9 @@ __all__ = [
     "auto_modes",
     "knn_graph",
     "coherent_parts",
+    "merge_non_part_boundaries",
+    "refine_boundaries",
+    "shell_thickness",
     "segment_eigenfunctions",
     "segment_eigenfunctions_many",
 ]
@@ -1374,6 +1380,104 @@ def refine_boundaries(
     return lab, {"pairs": done, "moved": int(np.count_nonzero(lab != original))}
 
 
+def shell_thickness(mask: np.ndarray) -> float:
+    """Mean thickness of Ω in grid spacings, ``2 |Ω| / |∂Ω|`` (nodes over boundary faces).
+
+    Exact for a flat band of Ω (both sides counted), which Ω around a sampled surface
+    is: a region's node count divided by it is its surface area, a boundary's cut faces
+    divided by it the boundary's length, both in grid units.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    padded = np.pad(mask, 1).astype(np.int8)
+    faces = sum(int(np.count_nonzero(np.diff(padded, axis=a))) for a in range(3))
+    return 2.0 * float(np.count_nonzero(mask)) / max(faces, 1)
+
+
+def merge_non_part_boundaries(
+    labels: np.ndarray,
+    graph: tuple[np.ndarray, np.ndarray],
+    capacities: np.ndarray,
+    thickness: np.ndarray,
+    shell: float,
+    min_capacity: float = 0.6,
+    max_thickness_ratio: float = 1.5,
+    min_width: float = 0.5,
+) -> tuple[np.ndarray, dict]:
+    """Merge pairs of adjacent regions whose boundary is no part boundary (one pass).
+
+    People cut shapes into parts along concave creases and where the thickness changes
+    (the minima rule of Hoffman and Richards, and necks); the splits of the eigenfunctions
+    also cut large bodies that have neither, because the eigenfunctions vary along them.
+    A boundary between regions a and b is taken for such a cut when all three hold:
+
+    * it lies on no concave crease: the mean of ``capacities`` over the edges it cuts is
+      above ``min_capacity`` (:func:`~volseg.creases.crease_capacities` is 1 on a plane and
+      about 0.2 across a concave right angle);
+    * a and b are alike in thickness: the ratio of the larger to the smaller median of
+      ``thickness`` over their nodes is below ``max_thickness_ratio``;
+    * it is wide, a cut across a body rather than a neck: its length is at least
+      ``min_width`` × the square root of the area of the larger region, both measured on
+      Ω as a band of mean thickness ``shell`` (length = cut edges / shell, area = nodes /
+      shell; the ratio is scale-free — about 2.5 for a sphere cut in half).
+
+    The qualifying pairs are merged in decreasing order of their mean capacity, each
+    region at most once: a region's figures describe it as the splits made it, and
+    merging a merged region again by figures it never had joined whole shapes into one
+    (docs/evaluation.md, "Parts merged across plain boundaries").
+
+    Parameters
+    ----------
+    labels : (n,) int array
+        Region of each node of Ω (C order).
+    graph : (rows, cols)
+        :func:`grid_graph` of Ω.
+    capacities : (len(rows),) float
+        Crease capacity of each edge (:func:`~volseg.creases.crease_capacities`).
+    thickness : (n,) float
+        Local thickness at the nodes (:func:`~volseg.thickness.thickness_channel`'s diameter).
+    shell : float
+        :func:`shell_thickness` of Ω.
+    min_capacity, max_thickness_ratio, min_width : float
+        The three thresholds above.
+
+    Returns
+    -------
+    labels : (n,) int32
+        Renumbered as :func:`_renumber` does (largest region first).
+    info : dict
+        ``merged`` (pairs merged) and ``pairs``: for each merged pair its ``capacity``,
+        ``thickness_ratio`` and ``width``.
+    """
+    rows, cols = graph
+    lab = np.asarray(labels, dtype=np.int64)
+    k = int(lab.max(initial=0)) + 1
+    a_of, b_of = lab[rows], lab[cols]
+    cut = a_of != b_of
+    lo, hi = np.minimum(a_of, b_of)[cut], np.maximum(a_of, b_of)[cut]
+    edges = np.zeros((k, k))
+    np.add.at(edges, (lo, hi), 1.0)
+    capacity = np.zeros((k, k))
+    np.add.at(capacity, (lo, hi), np.asarray(capacities, dtype=np.float64)[cut])
+    nodes = np.bincount(lab, minlength=k).astype(np.float64)
+    median = np.array([float(np.median(thickness[lab == r])) if nodes[r] else 0.0 for r in range(k)])
+    candidates = []
+    for a, b in zip(*np.nonzero(edges)):
+        mean_capacity = capacity[a, b] / edges[a, b]
+        ratio = max(median[a], median[b]) / max(min(median[a], median[b]), 1e-12)
+        width = edges[a, b] / np.sqrt(max(nodes[a], nodes[b]) * max(shell, 1e-12))
+        if mean_capacity > min_capacity and ratio < max_thickness_ratio and width >= min_width:
+            candidates.append((float(mean_capacity), int(a), int(b), float(ratio), float(width)))
+    merged, used, out = [], set(), lab.copy()
+    for mean_capacity, a, b, ratio, width in sorted(candidates, key=lambda c: (-c[0], c[1], c[2])):
+        if a in used or b in used:
+            continue
+        used.update((a, b))
+        out[lab == b] = a
+        merged.append({"capacity": mean_capacity, "thickness_ratio": ratio, "width": width})
+    renumbered, _ = _renumber(out)
+    return renumbered, {"merged": len(merged), "pairs": merged}
+
+
 # --------------------------------------------------------------------------- pipeline stage
 
 
@@ -1566,6 +1670,24 @@ def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray
     return refined, info
 
 
+def _merge_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray):
+    """:func:`merge_non_part_boundaries` for ``regions='auto'`` (after the refinement); labels, stats entry."""
+    info = {"enabled": bool(params.part_merge) and params.regions == "auto", "applied": False, "merged": 0}
+    if not info["enabled"] or labels.max(initial=0) < 1:
+        return labels, info
+    t0 = time.perf_counter()
+    capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
+    found = ctx.thickness(params.thickness_smoothing, "local", params.open_shell)
+    if capacities is None or found is None:
+        info["reason"] = "the shell encloses nothing (open_shell = 'skip')"
+        return labels, info
+    merged, stats = merge_non_part_boundaries(
+        labels, ctx.node_graph, capacities, found[1], shell_thickness(ctx.mask),
+        params.part_merge_crease, params.part_merge_thickness_ratio, params.part_merge_width)
+    info.update(applied=True, merged=stats["merged"], pairs=stats["pairs"], seconds=time.perf_counter() - t0)
+    return merged, info
+
+
 def _finish(
     ctx: _StageContext,
     params: SegmentationParams,
@@ -1582,6 +1704,7 @@ def _finish(
     t0 = time.perf_counter()
     sorted_labels, _ = _renumber(codes)
     sorted_labels, refine = _refine(ctx, params, sorted_labels)
+    sorted_labels, part_merge = _merge_parts(ctx, params, sorted_labels)
     node_labels = np.empty_like(sorted_labels)
     node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
     distinct = node_labels[ctx.nearest].astype(np.int64)
@@ -1628,6 +1751,7 @@ def _finish(
         "mode_rms": [float(v) for v in rms],
         "cleanup": cleanup,
         "refine": refine,
+        "part_merge": part_merge,
         **{key: value for key, value in solve.items() if key not in ("algorithm", "energies", "iterations", "stop_reason")},
         **seconds,
         "seconds_map": t1 - t0,

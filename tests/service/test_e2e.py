@@ -89,22 +89,23 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     thickness = seg["thickness"]  # two regions: Algorithm 1, eigenfunctions only
     assert thickness["enabled"] and not thickness["applied"] and "Algorithm" in thickness["reason"]
     assert thickness["measure"] == "local" and thickness["weight"] == 3.0 and thickness["smoothing"] == 20
+    # two regions asked for: the part merge (automatic K only) is off and merged nothing
+    assert seg["part_merge"] == {"enabled": False, "applied": False, "merged": 0}
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):
     spec = dict(live.SMALL_SPEC, segmentation={"regions": 2, "modes": [1, 2]})
-    t0 = time.perf_counter()
     r = client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": spec})
     assert r.status_code == 202, r.text
     job, _ = live.wait_job(client, r.json()["id"])
-    elapsed = time.perf_counter() - t0
     assert job["status"] == "succeeded", job
     assert job["stages"]["density"]["cached"] is True
     assert job["stages"]["eigensolve"]["cached"] is True
     assert job["stages"]["segmentation"]["cached"] is False
     first = first_job["job"]["stages"]
+    # the stage's own time, not the wall clock of the polls (which a warm worker makes as short for the
+    # first job as for this one): the eigensolve was read back, not recomputed
     assert job["stages"]["eigensolve"]["seconds"] < 0.1 * first["eigensolve"]["seconds"]
-    assert elapsed < 0.5 * first_job["seconds"], (elapsed, first_job["seconds"])
 
 
 def test_identical_job_is_fully_cached(client, dumbbell, dumbbell_cloud, first_job):

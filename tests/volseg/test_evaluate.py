@@ -448,3 +448,30 @@ def test_open_shell_thickness_and_refinement(measure, open_shell):
             assert rf["applied"] is (closed or open_shell == "as-filled")
             if not rf["applied"]:
                 assert "encloses nothing" in rf["reason"]
+
+
+def test_auto_k_merges_a_cup_cut_across_its_body(tmp_path):
+    """Cup 34: the splits cut the cup's wall across (no crease there, one thickness on both sides), which
+    no person does; the part merge joins the two and the scores against the 13 human segmentations
+    improve by far.  ``--no-part-merge`` gives the splits' four regions back."""
+    from volseg.cli import main
+    from volseg.evaluate import BenchmarkConfig, StageCache, evaluate_model, load_models
+
+    psb = shared_path("psb")
+    model = load_models(psb, ["34"])[0]
+    cache = StageCache(tmp_path / "cache")
+    merged = evaluate_model(model, BenchmarkConfig(protocols=("auto",)), cache)["auto"]
+    assert merged["part_merge"]["applied"] and merged["part_merge"]["merged"] == 1, merged["part_merge"]
+    (pair,) = merged["part_merge"]["pairs"]
+    assert pair["capacity"] > 0.6 and pair["thickness_ratio"] < 1.5 and pair["width"] >= 0.5
+    assert merged["regions"] == 3
+    assert merged["metrics"]["RI_error"] < 0.40 and merged["metrics"]["HD"] < 0.25, merged["metrics"]
+    out = tmp_path / "split.json"
+    assert main(["evaluate", "--psb", str(psb), "--models", "34", "--protocol", "auto", "--no-part-merge",
+                 "--cache-dir", str(tmp_path / "cache"), "-o", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["config"]["segmentation"]["part_merge"] is False
+    split = doc["models"][0]["auto"]
+    assert split["regions"] == 4 and not split["part_merge"]["enabled"]
+    assert split["metrics"]["RI_error"] > merged["metrics"]["RI_error"] + 0.15
+    assert split["metrics"]["HD"] > merged["metrics"]["HD"] + 0.1

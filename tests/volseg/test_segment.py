@@ -660,3 +660,84 @@ def test_segmentation_reports_the_refinement_and_can_switch_it_off(dumbbell_pipe
     assert np.count_nonzero(relabelled != off.node_labels) == r_on["moved_nodes"] > 0
     # the points follow their nearest node, as without the refinement
     assert np.mean(np.vectorize(match.get)(on.labels) == off.labels) > 0.9
+
+
+# --------------------------------------------------------------------------- part merge
+
+
+def _band(shape=(40, 10, 2)):
+    """A flat band of Ω two nodes thick (the shape Ω has around a sampled surface)."""
+    return np.ones(shape, dtype=bool)
+
+
+def _merge(mask, labels_volume, capacity_of_cut=1.0, thickness_of=None, **kw):
+    graph = S.grid_graph(mask)
+    labels = labels_volume[mask].astype(np.int64)
+    rows, cols = graph
+    capacities = np.where(labels[rows] != labels[cols], capacity_of_cut, 1.0)
+    thickness = np.full(labels.size, 2.0) if thickness_of is None else thickness_of[labels]
+    return S.merge_non_part_boundaries(labels, graph, capacities, thickness, S.shell_thickness(mask), **kw)
+
+
+def test_shell_thickness_of_a_flat_band_is_its_thickness():
+    # 2 |Ω| / |∂Ω| = 2 · 200·200·2 / (2·200² + 4·200·2) = 1.96: the rim is what keeps it from 2
+    assert S.shell_thickness(_band((200, 200, 2))) == pytest.approx(2 * 80000 / 81600)
+    assert S.shell_thickness(_band((300, 300, 3))) == pytest.approx(2 * 270000 / (2 * 90000 + 4 * 900))
+
+
+def test_a_plain_cut_across_a_body_is_merged():
+    mask = _band()
+    halves = np.where(np.arange(40)[:, None, None] < 20, 0, 1) * np.ones(mask.shape, dtype=np.int64)
+    labels, info = _merge(mask, halves)
+    assert labels.max() == 0 and info["merged"] == 1
+    # width = 20 cut edges / √(400 nodes · shell 1.6) = 0.79; capacity 1; thickness ratio 1
+    (pair,) = info["pairs"]
+    assert pair["width"] == pytest.approx(20 / np.sqrt(400 * S.shell_thickness(mask)))
+    assert pair["capacity"] == 1.0 and pair["thickness_ratio"] == 1.0
+
+
+@pytest.mark.parametrize("why", ["crease", "thickness", "narrow"])
+def test_a_part_boundary_is_kept(why):
+    mask = _band()
+    halves = np.where(np.arange(40)[:, None, None] < 20, 0, 1) * np.ones(mask.shape, dtype=np.int64)
+    if why == "crease":  # the cut runs along a concave crease (capacity 0.3 < 0.6)
+        labels, info = _merge(mask, halves, capacity_of_cut=0.3)
+    elif why == "thickness":  # a part twice as thick as the other
+        labels, info = _merge(mask, halves, thickness_of=np.array([2.0, 4.0]))
+    else:  # the same cut, but asked to be twice as wide as it is (a neck, relative to the regions)
+        labels, info = _merge(mask, halves, min_width=1.6)
+    assert labels.max() == 1 and info["merged"] == 0
+    # just inside each threshold the pair merges
+    if why == "crease":
+        assert _merge(mask, halves, capacity_of_cut=0.61)[1]["merged"] == 1
+    elif why == "thickness":
+        assert _merge(mask, halves, thickness_of=np.array([2.0, 2.9]))[1]["merged"] == 1
+    else:
+        assert _merge(mask, halves, min_width=0.78)[1]["merged"] == 1
+
+
+def test_a_neck_between_two_plates_is_kept():
+    # two 20 × 20 plates joined by a strip 2 nodes wide: the cut at the strip is short
+    mask = np.zeros((44, 20, 2), dtype=bool)
+    mask[:20] = True
+    mask[24:] = True
+    mask[20:24, 9:11] = True
+    sides = np.where(np.arange(44)[:, None, None] < 22, 0, 1) * np.ones(mask.shape, dtype=np.int64)
+    labels, info = _merge(mask, sides)
+    assert labels.max() == 1 and info["merged"] == 0
+
+
+def test_each_region_merges_at_most_once_most_plain_boundary_first():
+    mask = _band((60, 10, 2))
+    x = np.arange(60)[:, None, None] * np.ones(mask.shape, dtype=np.int64)
+    thirds = np.where(x < 20, 0, np.where(x < 40, 1, 2))
+    graph = S.grid_graph(mask)
+    labels = thirds[mask].astype(np.int64)
+    rows, cols = graph
+    a, b = labels[rows], labels[cols]
+    capacities = np.where((a != b) & (np.minimum(a, b) == 1), 0.8, np.where(a != b, 0.9, 1.0))
+    merged, info = S.merge_non_part_boundaries(labels, graph, capacities, np.full(labels.size, 2.0),
+                                               S.shell_thickness(mask))
+    # 0|1 (capacity 0.9) goes first; 1|2 (0.8) would qualify too but 1 is taken
+    assert info["merged"] == 1 and merged.max() == 1
+    assert np.array_equal(merged == merged[0], labels <= 1)

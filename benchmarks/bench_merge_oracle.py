@@ -1,0 +1,135 @@
+"""How far can merging regions take the segmentation?  Greedy merges chosen by the human segmentations.
+
+    python benchmarks/bench_merge_oracle.py --cache-dir ~/.cache/volseg/evaluate [--jobs 2]
+        [--over-threshold 0.01] [--over-max-regions 20] [-o per_model.json]
+
+For each model, two starting partitions from the recursive splits: the automatic one (``regions
+= 'auto'`` with the defaults, what ``volseg evaluate`` scores in its ``auto`` protocol) and a
+deliberately over-split one (``split_threshold`` and ``max_regions`` as given).  From each, an
+oracle merges regions: at every step it tries every pair of regions adjacent on Ω's grid, scores
+each merged labelling against all human segmentations of the model (the benchmark's pipeline:
+vertex labels → face majority → connected parts), and keeps the merge that lowers Rand Index
+error + Hamming Distance the most, until no merge lowers it.  No merge rule can do better than
+this oracle with these regions, so its row bounds what any rule for merging (or for K, which is a
+rule for merging the hierarchy) can reach; the gap that remains is in the boundaries themselves.
+The figures are in docs/evaluation.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from multiprocessing import Pool
+
+import numpy as np
+
+from volseg.evaluate import (
+    BenchmarkConfig,
+    StageCache,
+    _default_psb_dir,
+    _mean_metrics,
+    _stages,
+    default_cache_dir,
+    face_segmentation,
+    load_models,
+    score_segmentation,
+)
+from volseg.metrics import MeshMetricsContext
+from volseg.segment import grid_graph, segment_eigenfunctions_many
+
+METRICS = ("CD", "HD", "HD_Rm", "HD_Rf", "RI_error", "GCE_facecount", "LCE_facecount")
+OBJECTIVE = ("RI_error", "HD")
+
+
+def _score(context, humans, mesh, labels) -> dict:
+    return _mean_metrics(score_segmentation(context, face_segmentation(mesh, labels), humans))
+
+
+def _objective(scores: dict) -> float:
+    return sum(scores[m] for m in OBJECTIVE)
+
+
+def _oracle_merges(context, humans, mesh, point_labels, node_labels, graph) -> tuple[dict, int, int]:
+    """Greedy merges of adjacent regions that lower RI error + HD most; (scores, regions left, merges)."""
+    point_labels, node_labels = point_labels.copy(), node_labels.copy()
+    rows, cols = graph
+    current = _score(context, humans, mesh, point_labels)
+    merges = 0
+    while True:
+        a_of, b_of = node_labels[rows], node_labels[cols]
+        cut = a_of != b_of
+        pairs = set(zip(np.minimum(a_of, b_of)[cut].tolist(), np.maximum(a_of, b_of)[cut].tolist()))
+        best = None
+        for a, b in sorted(pairs):
+            scores = _score(context, humans, mesh, np.where(point_labels == b, a, point_labels))
+            if best is None or _objective(scores) < _objective(best[2]):
+                best = (a, b, scores)
+        if best is None or _objective(best[2]) >= _objective(current) - 1e-6:
+            break
+        a, b, current = best
+        point_labels[point_labels == b] = a
+        node_labels[node_labels == b] = a
+        merges += 1
+    return current, int(np.unique(point_labels).size), merges
+
+
+def _one(task) -> dict:
+    psb, model_id, cache_dir, over_threshold, over_max = task
+    model = load_models(psb, [model_id])[0]
+    config = BenchmarkConfig()
+    dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(cache_dir))
+    auto = config.segmentation.model_copy(update={"regions": "auto"})
+    over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max})
+    context = MeshMetricsContext(model.mesh)
+    humans = [context.prepare(h) for h in model.human]
+    mask = np.zeros(eig.grid.n_nodes, dtype=bool)
+    omega = np.asarray(eig.omega_index, dtype=np.int64)
+    mask[omega] = True
+    graph = grid_graph(mask.reshape(eig.grid.shape))
+    order = np.argsort(omega, kind="stable")  # eigen-stage order -> C order, the grid graph's numbering
+    out = {}
+    for name, params in (("auto", auto), ("over", over)):
+        res = segment_eigenfunctions_many(dens, eig, params, ["auto"])[0]
+        labels = np.asarray(res.labels, dtype=np.int64)
+        out[name] = dict(_score(context, humans, model.mesh, labels), K=float(np.unique(labels).size))
+        merged, k_left, _ = _oracle_merges(context, humans, model.mesh, labels,
+                                           np.asarray(res.node_labels, dtype=np.int64)[order], graph)
+        out[name + "+oracle"] = dict(merged, K=float(k_left))
+    return out
+
+
+def _mean(values) -> float:
+    return float(np.nanmean([np.nan if v is None else v for v in values]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--psb", default=str(_default_psb_dir()))
+    ap.add_argument("--cache-dir", default=str(default_cache_dir()), help="the stage cache of volseg evaluate")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--over-threshold", type=float, default=0.01, help="split_threshold of the over-split start")
+    ap.add_argument("--over-max-regions", type=int, default=20, help="max_regions of the over-split start")
+    ap.add_argument("-o", "--output", help="also write the per-model figures to this JSON file")
+    a = ap.parse_args()
+    ids = [m.model_id for m in load_models(a.psb)]
+    with Pool(a.jobs) as pool:
+        results = pool.map(_one, [(a.psb, mid, a.cache_dir, a.over_threshold, a.over_max_regions) for mid in ids])
+    rows = {
+        "auto": "automatic K (the defaults)",
+        "auto+oracle": "automatic K, then oracle merges",
+        "over": f"over-split (threshold {a.over_threshold:g}, at most {a.over_max_regions} regions)",
+        "over+oracle": "over-split, then oracle merges",
+    }
+    if a.output:
+        with open(a.output, "w") as f:
+            json.dump([dict(r, model_id=mid) for mid, r in zip(ids, results)], f, indent=1)
+    print(f"{len(results)} models")
+    print("| partition | mean K | CD | HD | HD Rm | HD Rf | 1−RI | GCE | LCE |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for key, label in rows.items():
+        cells = [_mean(r[key]["K"] for r in results)] + [_mean(r[key].get(m) for r in results) for m in METRICS]
+        print(f"| {label} | {cells[0]:.1f} | " + " | ".join(f"{v:.3f}" for v in cells[1:]) + " |")
+
+
+if __name__ == "__main__":
+    main()
