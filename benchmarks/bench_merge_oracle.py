@@ -5,7 +5,7 @@
 
 For each model, two starting partitions from the recursive splits: the automatic one (``regions
 = 'auto'`` with the defaults, what ``volseg evaluate`` scores in its ``auto`` protocol) and a
-deliberately over-split one (``split_threshold`` and ``max_regions`` as given).  From each, an
+deliberately over-split one (``split_threshold`` and ``max_regions`` as given, no part merge).  From each, an
 oracle merges regions: at every step it tries every pair of regions adjacent on Ω's grid, scores
 each merged labelling against all human segmentations of the model (the benchmark's pipeline:
 vertex labels → face majority → connected parts), and keeps the merge that lowers Rand Index
@@ -79,7 +79,8 @@ def _one(task) -> dict:
     config = BenchmarkConfig()
     dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(cache_dir))
     auto = config.segmentation.model_copy(update={"regions": "auto"})
-    over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max})
+    # the raw hierarchy, without the part merge: the oracle gets every boundary the splits made
+    over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max, "part_merge": False})
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
     mask = np.zeros(eig.grid.n_nodes, dtype=bool)
@@ -117,7 +118,7 @@ def main() -> None:
     rows = {
         "auto": "automatic K (the defaults)",
         "auto+oracle": "automatic K, then oracle merges",
-        "over": f"over-split (threshold {a.over_threshold:g}, at most {a.over_max_regions} regions)",
+        "over": f"over-split (threshold {a.over_threshold:g}, at most {a.over_max_regions} regions, no part merge)",
         "over+oracle": "over-split, then oracle merges",
     }
     if a.output:
