@@ -1423,7 +1423,7 @@ def merge_non_part_boundaries(
     The qualifying pairs are merged in decreasing order of their mean capacity, each
     region at most once: a region's figures describe it as the splits made it, and
     merging a merged region again by figures it never had joined whole shapes into one
-    (docs/evaluation.md, "Parts merged across plain boundaries").
+    (docs/method.md §7, "Parts merged across plain boundaries").
 
     Parameters
     ----------
