@@ -1590,7 +1590,8 @@ class _StageContext:
         open scan it is the shell's), and None with ``"skip"``; the shape diameter needs the
         enclosed solid for its rays and is None either way.
         """
-        key = (int(smoothing), measure, open_shell)
+        # where Ω encloses a solid, open_shell changes nothing: one entry serves both values
+        key = (int(smoothing), measure, open_shell if self.solid is None else "enclosed")
         if key not in self._thickness:
             if self.solid is None and (measure == "shape-diameter" or open_shell == "skip"):
                 self._thickness[key] = None

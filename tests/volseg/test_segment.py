@@ -741,3 +741,15 @@ def test_each_region_merges_at_most_once_most_plain_boundary_first():
     # 0|1 (capacity 0.9) goes first; 1|2 (0.8) would qualify too but 1 is taken
     assert info["merged"] == 1 and merged.max() == 1
     assert np.array_equal(merged == merged[0], labels <= 1)
+
+
+def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_values(dumbbell_pipeline):
+    """open_shell only matters where Ω encloses nothing; on the dumbbell's closed shell both values
+    give the one channel, computed once."""
+    _, dens, eig = dumbbell_pipeline
+    ctx = S._StageContext(dens, eig)
+    assert ctx.solid is not None
+    skip = ctx.thickness(20, "local", "skip")
+    filled = ctx.thickness(20, "local", "as-filled")
+    assert skip is filled and len(ctx._thickness) == 1
+    assert skip[1].shape == (int(np.count_nonzero(ctx.mask)),) and np.all(skip[1] > 0)
