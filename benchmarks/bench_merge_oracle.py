@@ -22,6 +22,7 @@ import json
 from multiprocessing import Pool
 
 import numpy as np
+from bench_fixed_k import METRICS, _mean  # this script's folder is on sys.path when it runs
 
 from volseg.evaluate import (
     BenchmarkConfig,
@@ -35,9 +36,8 @@ from volseg.evaluate import (
     score_segmentation,
 )
 from volseg.metrics import MeshMetricsContext
-from volseg.segment import grid_graph, segment_eigenfunctions_many
+from volseg.segment import _StageContext, segment_eigenfunctions_many
 
-METRICS = ("CD", "HD", "HD_Rm", "HD_Rf", "RI_error", "GCE_facecount", "LCE_facecount")
 OBJECTIVE = ("RI_error", "HD")
 
 
@@ -83,24 +83,16 @@ def _one(task) -> dict:
     over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max, "part_merge": False})
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
-    mask = np.zeros(eig.grid.n_nodes, dtype=bool)
-    omega = np.asarray(eig.omega_index, dtype=np.int64)
-    mask[omega] = True
-    graph = grid_graph(mask.reshape(eig.grid.shape))
-    order = np.argsort(omega, kind="stable")  # eigen-stage order -> C order, the grid graph's numbering
+    ctx = _StageContext(dens, eig)  # Ω's grid graph and the map from the eigen stage's node order to it
     out = {}
     for name, params in (("auto", auto), ("over", over)):
         res = segment_eigenfunctions_many(dens, eig, params, ["auto"])[0]
         labels = np.asarray(res.labels, dtype=np.int64)
         out[name] = dict(_score(context, humans, model.mesh, labels), K=float(np.unique(labels).size))
         merged, k_left, _ = _oracle_merges(context, humans, model.mesh, labels,
-                                           np.asarray(res.node_labels, dtype=np.int64)[order], graph)
+                                           np.asarray(res.node_labels, dtype=np.int64)[ctx.order], ctx.node_graph)
         out[name + "+oracle"] = dict(merged, K=float(k_left))
     return out
-
-
-def _mean(values) -> float:
-    return float(np.nanmean([np.nan if v is None else v for v in values]))
 
 
 def main() -> None:

@@ -82,6 +82,8 @@ _DEFAULTS = SegmentationParams()
 #: mean of the ring node's neighbours in Ω.
 _EXTENSION_STEPS = 32
 _PROGRESS_EVERY = 10
+#: Why the thickness channel, the refinement and the part merge are left out of an open shell.
+_NOTHING_ENCLOSED = "the shell encloses nothing (open_shell = 'skip')"
 
 
 # --------------------------------------------------------------------------- operator
@@ -466,13 +468,19 @@ def _kmeans(feats: np.ndarray, k: int, seed: int = 0, iters: int = 100) -> np.nd
     return labels
 
 
-def _face_adjacency(graph: tuple[np.ndarray, np.ndarray], labels: np.ndarray, k: int) -> np.ndarray:
-    """(k, k) number of edges of Ω's :func:`grid_graph` joining label i and label j (labels in C order of Ω)."""
+def _face_adjacency(graph: tuple[np.ndarray, np.ndarray], labels: np.ndarray, k: int,
+                    weights: np.ndarray | None = None) -> np.ndarray:
+    """(k, k) number of edges of Ω's :func:`grid_graph` joining label i and label j (labels in C order of Ω);
+    with ``weights`` (one per edge) their sum instead."""
     rows, cols = graph
     x, y = labels[rows], labels[cols]
     ok = x != y
-    adj = np.zeros((k, k), dtype=np.int64)
-    np.add.at(adj, (x[ok], y[ok]), 1)
+    if weights is None:
+        adj = np.zeros((k, k), dtype=np.int64)
+        np.add.at(adj, (x[ok], y[ok]), 1)
+    else:
+        adj = np.zeros((k, k), dtype=np.float64)
+        np.add.at(adj, (x[ok], y[ok]), np.asarray(weights, dtype=np.float64)[ok])
     return adj + adj.T
 
 
@@ -1388,8 +1396,7 @@ def shell_thickness(mask: np.ndarray) -> float:
     divided by it the boundary's length, both in grid units.
     """
     mask = np.asarray(mask, dtype=bool)
-    padded = np.pad(mask, 1).astype(np.int8)
-    faces = sum(int(np.count_nonzero(np.diff(padded, axis=a))) for a in range(3))
+    faces = _cut_faces(np.pad(mask, 1).astype(np.int64))  # faces between Ω (1) and the rest (0)
     return 2.0 * float(np.count_nonzero(mask)) / max(faces, 1)
 
 
@@ -1448,20 +1455,14 @@ def merge_non_part_boundaries(
         ``merged`` (pairs merged) and ``pairs``: for each merged pair its ``capacity``,
         ``thickness_ratio`` and ``width``.
     """
-    rows, cols = graph
     lab = np.asarray(labels, dtype=np.int64)
     k = int(lab.max(initial=0)) + 1
-    a_of, b_of = lab[rows], lab[cols]
-    cut = a_of != b_of
-    lo, hi = np.minimum(a_of, b_of)[cut], np.maximum(a_of, b_of)[cut]
-    edges = np.zeros((k, k))
-    np.add.at(edges, (lo, hi), 1.0)
-    capacity = np.zeros((k, k))
-    np.add.at(capacity, (lo, hi), np.asarray(capacities, dtype=np.float64)[cut])
+    edges = _face_adjacency(graph, lab, k)
+    capacity = _face_adjacency(graph, lab, k, capacities)
     nodes = np.bincount(lab, minlength=k).astype(np.float64)
     median = np.array([float(np.median(thickness[lab == r])) if nodes[r] else 0.0 for r in range(k)])
     candidates = []
-    for a, b in zip(*np.nonzero(edges)):
+    for a, b in zip(*np.nonzero(np.triu(edges, 1))):
         mean_capacity = capacity[a, b] / edges[a, b]
         ratio = max(median[a], median[b]) / max(min(median[a], median[b]), 1e-12)
         width = edges[a, b] / np.sqrt(max(nodes[a], nodes[b]) * max(shell, 1e-12))
@@ -1634,7 +1635,7 @@ def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.nd
     if found is None:
         info["reason"] = ("the shell encloses nothing (no solid for the shape diameter's rays)"
                           if params.thickness_measure == "shape-diameter" else
-                          "the shell encloses nothing (open_shell = 'skip')")
+                          _NOTHING_ENCLOSED)
         return feats, info
     channel, diameter = found
     spacing = float(ctx.eig.grid.spacing)
@@ -1663,7 +1664,7 @@ def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray
     info["enclosed"] = ctx.solid is not None
     capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
     if capacities is None:
-        info["reason"] = "the shell encloses nothing (open_shell = 'skip')"
+        info["reason"] = _NOTHING_ENCLOSED
         return labels, info
     refined, moved = refine_boundaries(labels, ctx.node_graph, capacities, params.refine_hops)
     refined, _ = _renumber(refined)
@@ -1680,7 +1681,7 @@ def _merge_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.nd
     capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
     found = ctx.thickness(params.thickness_smoothing, "local", params.open_shell)
     if capacities is None or found is None:
-        info["reason"] = "the shell encloses nothing (open_shell = 'skip')"
+        info["reason"] = _NOTHING_ENCLOSED
         return labels, info
     merged, stats = merge_non_part_boundaries(
         labels, ctx.node_graph, capacities, found[1], shell_thickness(ctx.mask),
