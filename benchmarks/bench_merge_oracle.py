@@ -11,8 +11,10 @@ each merged labelling against all human segmentations of the model (the benchmar
 vertex labels → face majority → connected parts), and keeps the merge that lowers Rand Index
 error + Hamming Distance the most, until no merge lowers it.  No merge rule can do better than
 this oracle with these regions, so its row bounds what any rule for merging (or for K, which is a
-rule for merging the hierarchy) can reach; the gap that remains is in the boundaries themselves.
-The figures are in docs/evaluation.md.
+rule for merging the hierarchy) can reach from them.  From a deep enough over-split
+(``--over-threshold 0.002 --over-max-regions 40``) it reaches 1−RI 0.124 and HD 0.128 on the 38
+models: the boundaries people draw are among the hierarchy's, the rule to pick them is what is
+missing.  The figures are in docs/evaluation.md.
 """
 
 from __future__ import annotations
