@@ -5,11 +5,11 @@
 
 For each model, two starting partitions from the recursive splits: the automatic one (``regions
 = 'auto'`` with the defaults, what ``volseg evaluate`` scores in its ``auto`` protocol) and a
-deliberately over-split one (``split_threshold`` and ``max_regions`` as given, no part merge).  From each, an
-oracle merges regions: at every step it tries every pair of regions adjacent on Ω's grid, scores
-each merged labelling against all human segmentations of the model (the benchmark's pipeline:
-vertex labels → face majority → connected parts), and keeps the merge that lowers Rand Index
-error + Hamming Distance the most, until no merge lowers it.  No merge rule can do better than
+deliberately over-split one (``split_threshold`` and ``max_regions`` as given, no part merge, no
+sub-parts).  From each, an oracle merges regions: at every step it tries every pair of regions
+adjacent on Ω's grid, scores each merged labelling against all human segmentations of the model
+(the benchmark's pipeline: vertex labels → face majority → connected parts), and keeps the merge
+that lowers Rand Index error + Hamming Distance the most, until no merge lowers it.  No merge rule can do better than
 this oracle with these regions, so its row bounds what any rule for merging (or for K, which is a
 rule for merging the hierarchy) can reach from them.  From a deep enough over-split
 (``--over-threshold 0.002 --over-max-regions 40``) it reaches 1−RI 0.124 and HD 0.128 on the 38
@@ -81,8 +81,9 @@ def _one(task) -> dict:
     config = BenchmarkConfig()
     dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(cache_dir))
     auto = config.segmentation.model_copy(update={"regions": "auto"})
-    # the raw hierarchy, without the part merge: the oracle gets every boundary the splits made
-    over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max, "part_merge": False})
+    # the raw hierarchy, without the part merge and the sub-parts: the oracle gets every boundary the splits made
+    over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max, "part_merge": False,
+                                   "sub_parts": False})
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
     ctx = _StageContext(dens, eig)  # Ω's grid graph and the map from the eigen stage's node order to it
@@ -112,7 +113,7 @@ def main() -> None:
     rows = {
         "auto": "automatic K (the defaults)",
         "auto+oracle": "automatic K, then oracle merges",
-        "over": f"over-split (threshold {a.over_threshold:g}, at most {a.over_max_regions} regions, no part merge)",
+        "over": f"over-split (threshold {a.over_threshold:g}, at most {a.over_max_regions} regions, no part merge or sub-parts)",
         "over+oracle": "over-split, then oracle merges",
     }
     if a.output:

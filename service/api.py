@@ -917,6 +917,7 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
         "refine": stats.get("refine", {"enabled": False, "applied": False}),
         "thickness": stats.get("thickness", {"enabled": False, "applied": False}),
         "part_merge": stats.get("part_merge", {"enabled": False, "applied": False, "merged": 0}),
+        "sub_parts": stats.get("sub_parts", {"enabled": False, "applied": False, "added": 0}),
         "seconds": stats["seconds"],
     }
 

@@ -199,6 +199,10 @@ class Segmentation(BaseModel):
                              "'auto' only): enabled, applied (false with a reason when Ω encloses nothing and "
                              "open_shell is 'skip'), merged (pairs), pairs (capacity, thickness_ratio, width of "
                              "each) (docs/method.md §7).")
+    sub_parts: dict = Field(description="Parts bounded by a concave crease added from deeper in the hierarchy "
+                            "(regions 'auto' only): enabled, applied (false with a reason when Ω encloses nothing "
+                            "and open_shell is 'skip'), added (parts), deep_regions, parts (capacity, width, nodes "
+                            "of each) (docs/method.md §7).")
     seconds: float = Field(ge=0, description="Time of the segmentation stage.")
 
 

@@ -130,6 +130,13 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
                    help="part merge: regions whose median thicknesses differ by less than this factor are alike")
     g.add_argument("--part-merge-width", type=float, default=s.part_merge_width,
                    help="part merge: least boundary length over √(area of the larger region)")
+    g.add_argument("--no-sub-parts", action="store_true",
+                   help="with --regions auto: add no parts from deeper in the hierarchy (regions bounded by a "
+                        "concave crease inside a region)")
+    g.add_argument("--sub-part-crease", type=float, default=s.sub_part_crease,
+                   help="sub-parts: mean crease capacity of the boundary below which a concave crease bounds it")
+    g.add_argument("--sub-part-width", type=float, default=s.sub_part_width,
+                   help="sub-parts: most boundary length over √(area of the part)")
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
                    help="recursive splits: weight of the thickness channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
@@ -185,6 +192,8 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               part_merge=not a.no_part_merge, part_merge_crease=a.part_merge_crease,
                               part_merge_thickness_ratio=a.part_merge_thickness_ratio,
                               part_merge_width=a.part_merge_width,
+                              sub_parts=not a.no_sub_parts, sub_part_crease=a.sub_part_crease,
+                              sub_part_width=a.sub_part_width,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
                               thickness_measure=a.thickness_measure, open_shell=a.open_shell,
                               cleanup_scope=a.cleanup_scope,
@@ -350,6 +359,10 @@ def cmd_segment(a) -> int:
     if pm.get("applied") and pm.get("merged"):
         n_m = pm["merged"]
         coherent += f"; {n_m} pair{'' if n_m == 1 else 's'} of regions merged across plain boundaries"
+    sp = seg.stats.get("sub_parts", {})
+    if sp.get("applied") and sp.get("added"):
+        n_a = sp["added"]
+        coherent += f"; {n_a} part{'' if n_a == 1 else 's'} bounded by concave creases added"
     th = seg.stats.get("thickness", {})
     features = f"modes {seg.modes}"
     if th.get("applied"):

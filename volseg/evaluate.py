@@ -490,6 +490,7 @@ def evaluate_model(
             "refine": res.stats["refine"],
             "thickness": res.stats["thickness"],
             "part_merge": res.stats["part_merge"],
+            "sub_parts": res.stats["sub_parts"],
         }
     if "by-segmentation" in config.protocols:
         rows, per_seg = [], []

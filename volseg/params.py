@@ -356,6 +356,35 @@ class SegmentationParams(_Model):
         description="Part merge: a boundary at least this many times the square root of the larger region's "
         "area long is a cut across a body (about 2.5 for a sphere cut in half; a neck is far below).",
     )
+    sub_parts: bool = Field(
+        True,
+        description="With regions = 'auto', after the part merge: split the hierarchy further (to "
+        "sub_part_split_threshold / sub_part_max_regions), and within each region make every deeper "
+        "region but the largest a region of its own when a concave crease bounds it (mean crease capacity "
+        "of its boundary below sub_part_crease) and it stands out (boundary shorter than sub_part_width × "
+        "√(its area)): the small parts — legs, arms, a head — that come after the automatic K stops.  Needs "
+        "the refinement's normals, so it is skipped when the shell encloses nothing and open_shell = "
+        "'skip'.  See docs/method.md §7.",
+    )
+    sub_part_crease: float = Field(
+        0.3, gt=0, le=1,
+        description="Sub-parts: a deeper region whose boundary with the rest of its region has a mean crease "
+        "capacity below this is bounded by a concave crease (about 0.2 across a concave right angle).",
+    )
+    sub_part_width: float = Field(
+        2.0, gt=0, le=100,
+        description="Sub-parts: a deeper region whose boundary is shorter than this many times the square "
+        "root of its own area stands out from its region (a shallow patch ringed by a crease does not).",
+    )
+    sub_part_split_threshold: float = Field(
+        0.002, gt=0, lt=1,
+        description="Sub-parts: the deeper partition is the hierarchy where a split no longer lowers the "
+        "energy by this fraction of the data term of Ω as one region (split_threshold of the automatic K).",
+    )
+    sub_part_max_regions: int = Field(
+        40, ge=2, le=256,
+        description="Sub-parts: … or where it has this many regions.",
+    )
     mu: float = Field(
         10.0,
         gt=0,

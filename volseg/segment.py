@@ -16,9 +16,10 @@ split_bregman_four_phase
     Algorithm 2 on given features, mask and φ.
 initial_labels
     The initial partition: signs of the modes or k-means of F.
-refine_boundaries, merge_non_part_boundaries
+refine_boundaries, merge_non_part_boundaries, add_salient_parts
     Boundaries moved onto concave creases; regions merged across boundaries that are
-    no part boundary (automatic K).
+    no part boundary, and parts bounded by a concave crease added from a deeper level
+    of the hierarchy (automatic K).
 segment_eigenfunctions
     The pipeline's segmentation stage: modes → features → algorithm → labels of
     the grid nodes and of the input points (``SegmentationResult``).
@@ -1479,6 +1480,93 @@ def merge_non_part_boundaries(
     return renumbered, {"merged": len(merged), "pairs": merged}
 
 
+def add_salient_parts(
+    labels: np.ndarray,
+    deep_labels: np.ndarray,
+    graph: tuple[np.ndarray, np.ndarray],
+    capacities: np.ndarray,
+    shell: float,
+    max_capacity: float = 0.3,
+    max_width: float = 2.0,
+) -> tuple[np.ndarray, dict]:
+    """Split off the parts a deeper partition finds inside a region where a concave crease bounds them.
+
+    The automatic K stops the hierarchy when a split no longer lowers the energy by much,
+    and small parts that people draw — a table's legs, an octopus' arms, a head on its
+    neck — often come later in it.  People see a part where a concave crease bounds it
+    and it stands out from the rest (the minima rule and part salience: Hoffman, D. D.
+    and Singh, M. (1997) Salience of visual parts.  Cognition 63(1), 29–78).
+    ``deep_labels`` is a deeper partition of the same hierarchy; every region of it is
+    taken to lie in the region of ``labels`` that holds most of its nodes.  Within each
+    region of ``labels``, each deep region but the largest becomes a region of its own
+    (its nodes inside that region) when both hold:
+
+    * a concave crease bounds it: the mean of ``capacities`` over the edges between it and
+      the rest of the region is below ``max_capacity`` (1 on a plane, about 0.2 across a
+      concave right angle, :func:`~volseg.creases.crease_capacities`);
+    * it stands out: the boundary is shorter than ``max_width`` × the square root of its
+      own area, both measured on Ω as a band of mean thickness ``shell`` (length = cut
+      edges / shell, area = nodes / shell, as in :func:`merge_non_part_boundaries`) — a
+      patch bounded all round by a long crease, a shallow dent, is not a part.
+
+    Parameters
+    ----------
+    labels : (n,) int array
+        Region of each node of Ω (C order), after the refinement and the part merge.
+    deep_labels : (n,) int array
+        A deeper partition of Ω (the hierarchy split further, refined), C order.
+    graph : (rows, cols)
+        :func:`grid_graph` of Ω.
+    capacities : (len(rows),) float
+        Crease capacity of each edge (:func:`~volseg.creases.crease_capacities`).
+    shell : float
+        :func:`shell_thickness` of Ω.
+    max_capacity, max_width : float
+        The two thresholds above.
+
+    Returns
+    -------
+    labels : (n,) int32
+        Renumbered as :func:`_renumber` does (largest region first).
+    info : dict
+        ``added`` (parts split off) and ``parts``: for each its ``capacity``, ``width``
+        and ``nodes``.
+    """
+    lab = np.asarray(labels, dtype=np.int64)
+    deep = np.asarray(deep_labels, dtype=np.int64)
+    rows, cols = graph
+    caps = np.asarray(capacities, dtype=np.float64)
+    k, k_deep = int(lab.max(initial=0)) + 1, int(deep.max(initial=0)) + 1
+    overlap = np.zeros((k_deep, k), dtype=np.int64)
+    np.add.at(overlap, (deep, lab), 1)
+    owner = overlap.argmax(axis=1)
+    deep_size = overlap.sum(axis=1)
+    out, next_label, added = lab.copy(), k, []
+    for region in range(k):
+        inside = np.flatnonzero((owner == region) & (deep_size > 0))
+        if inside.size < 2:
+            continue
+        largest = inside[np.argmax(deep_size[inside])]
+        in_region = lab == region
+        for d in inside:
+            if d == largest:
+                continue
+            part = in_region & (deep == d)
+            rest = in_region & ~part
+            cut = (part[rows] & rest[cols]) | (rest[rows] & part[cols])
+            n_cut = int(np.count_nonzero(cut))
+            if n_cut == 0 or not rest.any():
+                continue
+            capacity = float(caps[cut].mean())
+            width = n_cut / np.sqrt(np.count_nonzero(part) * max(shell, 1e-12))
+            if capacity < max_capacity and width < max_width:
+                out[part] = next_label
+                next_label += 1
+                added.append({"capacity": capacity, "width": float(width), "nodes": int(np.count_nonzero(part))})
+    renumbered, _ = _renumber(out)
+    return renumbered, {"added": len(added), "parts": added}
+
+
 # --------------------------------------------------------------------------- pipeline stage
 
 
@@ -1690,6 +1778,33 @@ def _merge_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.nd
     return merged, info
 
 
+def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray,
+                   deep_codes: np.ndarray | None):
+    """:func:`add_salient_parts` for ``regions='auto'`` (after the part merge); labels, stats entry.
+
+    ``deep_codes`` is the hierarchy's partition at ``sub_part_split_threshold`` /
+    ``sub_part_max_regions`` (None: not computed, nothing to add); it is refined onto the
+    creases like the automatic partition before its regions are compared.
+    """
+    info = {"enabled": bool(params.sub_parts) and params.regions == "auto", "applied": False, "added": 0}
+    if not info["enabled"]:
+        return labels, info
+    t0 = time.perf_counter()
+    capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
+    if capacities is None:
+        info["reason"] = _NOTHING_ENCLOSED
+        return labels, info
+    if deep_codes is None:  # the caller split no further (it does whenever there are capacities)
+        return labels, info
+    deep, _ = _renumber(deep_codes)
+    deep, _ = _refine(ctx, params, deep)
+    info["deep_regions"] = int(deep.max()) + 1
+    added, stats = add_salient_parts(labels, deep, ctx.node_graph, capacities, shell_thickness(ctx.mask),
+                                     params.sub_part_crease, params.sub_part_width)
+    info.update(applied=True, added=stats["added"], parts=stats["parts"], seconds=time.perf_counter() - t0)
+    return added, info
+
+
 def _finish(
     ctx: _StageContext,
     params: SegmentationParams,
@@ -1699,6 +1814,7 @@ def _finish(
     modes: list[int],
     solve: dict,
     seconds: dict,
+    deep_codes: np.ndarray | None = None,
 ):
     """Node codes (C order) → SegmentationResult: renumbering, points, coherent parts, stats."""
     from .pipeline import SegmentationResult
@@ -1707,6 +1823,7 @@ def _finish(
     sorted_labels, _ = _renumber(codes)
     sorted_labels, refine = _refine(ctx, params, sorted_labels)
     sorted_labels, part_merge = _merge_parts(ctx, params, sorted_labels)
+    sorted_labels, sub_parts = _add_sub_parts(ctx, params, sorted_labels, deep_codes)
     node_labels = np.empty_like(sorted_labels)
     node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
     distinct = node_labels[ctx.nearest].astype(np.int64)
@@ -1754,6 +1871,7 @@ def _finish(
         "cleanup": cleanup,
         "refine": refine,
         "part_merge": part_merge,
+        "sub_parts": sub_parts,
         **{key: value for key, value in solve.items() if key not in ("algorithm", "energies", "iterations", "stop_reason")},
         **seconds,
         "seconds_map": t1 - t0,
@@ -1779,6 +1897,30 @@ def _finish(
         modes=list(modes),
         stats=stats,
     )
+
+
+def _deep_state(splitter: _RecursiveSplitter, states: list, gains: list, counts: list,
+                params: SegmentationParams) -> np.ndarray:
+    """The hierarchy's partition where the automatic rule would stop with ``sub_part_split_threshold``
+    and ``sub_part_max_regions``: the first state with that many regions or whose best split gains
+    less than that fraction of the data term.  ``states``, ``gains`` and ``counts`` (one greedy
+    sequence) are extended in place when the splitter has not yet gone that deep."""
+    limit = splitter.data_weight * splitter.total_sse * params.sub_part_split_threshold
+
+    def first() -> int | None:
+        for j, count in enumerate(counts):
+            if count >= params.sub_part_max_regions or (j < len(gains) and gains[j] < limit):
+                return j
+        return None
+
+    found = first()
+    if found is None:  # split on from where the hierarchy stopped (its last state is the new run's first)
+        more, more_gains, _ = splitter.run(1, True, params.sub_part_max_regions, params.sub_part_split_threshold)
+        states += more[1:]
+        gains += more_gains
+        counts += [int(np.unique(s).size) for s in more[1:]]
+        found = first()
+    return states[len(states) - 1 if found is None else found]
 
 
 def segment_eigenfunctions_many(
@@ -1851,8 +1993,11 @@ def segment_eigenfunctions_many(
             p0.split_threshold,
             progress=part(len(paper) + gi),
         )
-        t1 = time.perf_counter()
         counts = [int(np.unique(s).size) for s in states]
+        deep_codes = None
+        if auto and p0.sub_parts and ctx.crease_capacities(p0.refine_convex_weight, p0.open_shell) is not None:
+            deep_codes = _deep_state(splitter, states, gains, counts, p0)
+        t1 = time.perf_counter()
         energy = splitter.total_sse - np.concatenate([[0.0], np.cumsum(gains)])
         for i in members:
             t2 = time.perf_counter()
@@ -1879,7 +2024,8 @@ def segment_eigenfunctions_many(
                 "thickness": thickness,
             }
             seconds = {"seconds_solve": (t1 - t0) / len(members), "seconds_merge": time.perf_counter() - t2}
-            results[i] = _finish(ctx, p, codes, feats, rms, list(modes), solve, seconds)
+            results[i] = _finish(ctx, p, codes, feats, rms, list(modes), solve, seconds,
+                                 deep_codes if p.regions == "auto" else None)
     report(1.0, "segmentation done")
     return results
 

@@ -91,6 +91,7 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     assert thickness["measure"] == "local" and thickness["weight"] == 3.0 and thickness["smoothing"] == 20
     # two regions asked for: the part merge (automatic K only) is off and merged nothing
     assert seg["part_merge"] == {"enabled": False, "applied": False, "merged": 0}
+    assert seg["sub_parts"] == {"enabled": False, "applied": False, "added": 0}
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

@@ -460,7 +460,12 @@ def test_auto_k_merges_a_cup_cut_across_its_body(tmp_path):
     psb = shared_path("psb")
     model = load_models(psb, ["34"])[0]
     cache = StageCache(tmp_path / "cache")
-    merged = evaluate_model(model, BenchmarkConfig(protocols=("auto",)), cache)["auto"]
+    # the sub-parts step (which adds one small part here) off in both runs: this is the part merge's test
+    from volseg.evaluate import BENCHMARK_SEGMENTATION
+
+    config = BenchmarkConfig(protocols=("auto",),
+                             segmentation=BENCHMARK_SEGMENTATION.model_copy(update={"sub_parts": False}))
+    merged = evaluate_model(model, config, cache)["auto"]
     assert merged["part_merge"]["applied"] and merged["part_merge"]["merged"] == 1, merged["part_merge"]
     (pair,) = merged["part_merge"]["pairs"]
     assert pair["capacity"] > 0.6 and pair["thickness_ratio"] < 1.5 and pair["width"] >= 0.5
@@ -468,10 +473,36 @@ def test_auto_k_merges_a_cup_cut_across_its_body(tmp_path):
     assert merged["metrics"]["RI_error"] < 0.40 and merged["metrics"]["HD"] < 0.25, merged["metrics"]
     out = tmp_path / "split.json"
     assert main(["evaluate", "--psb", str(psb), "--models", "34", "--protocol", "auto", "--no-part-merge",
-                 "--cache-dir", str(tmp_path / "cache"), "-o", str(out)]) == 0
+                 "--no-sub-parts", "--cache-dir", str(tmp_path / "cache"), "-o", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["config"]["segmentation"]["part_merge"] is False
     split = doc["models"][0]["auto"]
     assert split["regions"] == 4 and not split["part_merge"]["enabled"]
     assert split["metrics"]["RI_error"] > merged["metrics"]["RI_error"] + 0.15
     assert split["metrics"]["HD"] > merged["metrics"]["HD"] + 0.1
+
+
+def test_auto_k_adds_the_legs_of_a_table(tmp_path):
+    """Table 142: the automatic K stops at three regions; the table's eight legs, bounded by concave
+    creases where they meet the top, come later in the hierarchy.  The sub-parts step adds some of them
+    and the scores against the human segmentations improve; ``--no-sub-parts`` gives the three back."""
+    from volseg.cli import main
+    from volseg.evaluate import BenchmarkConfig, StageCache, evaluate_model, load_models
+
+    psb = shared_path("psb")
+    model = load_models(psb, ["142"])[0]
+    cache = StageCache(tmp_path / "cache")
+    added = evaluate_model(model, BenchmarkConfig(protocols=("auto",)), cache)["auto"]
+    sub = added["sub_parts"]
+    assert sub["applied"] and sub["added"] >= 4, sub
+    assert all(p["capacity"] < 0.3 and p["width"] < 2.0 for p in sub["parts"])
+    assert added["regions"] >= 7
+    out = tmp_path / "without.json"
+    assert main(["evaluate", "--psb", str(psb), "--models", "142", "--protocol", "auto", "--no-sub-parts",
+                 "--cache-dir", str(tmp_path / "cache"), "-o", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["config"]["segmentation"]["sub_parts"] is False
+    without = doc["models"][0]["auto"]
+    assert without["regions"] == added["regions"] - sub["added"] and not without["sub_parts"]["enabled"]
+    assert without["metrics"]["RI_error"] > added["metrics"]["RI_error"] + 0.05
+    assert without["metrics"]["HD"] > added["metrics"]["HD"] + 0.02

@@ -743,6 +743,75 @@ def test_each_region_merges_at_most_once_most_plain_boundary_first():
     assert np.array_equal(merged == merged[0], labels <= 1)
 
 
+# --------------------------------------------------------------------------- sub-parts
+
+
+def _plate_with_leg():
+    """A 30 × 30 plate of Ω two nodes thick with a 4 × 4 stub (a leg, 6 nodes long) on one edge.
+    The automatic partition has it all as one region; the deeper one has the plate's two halves and
+    the leg."""
+    mask = np.zeros((36, 30, 2), dtype=bool)
+    mask[:30] = True
+    mask[30:, 13:17] = True
+    x = np.broadcast_to(np.arange(36)[:, None, None], mask.shape)[mask]
+    deep = np.where(x >= 30, 2, np.where(x < 15, 0, 1))
+    return mask, x, np.zeros_like(deep), deep
+
+
+def _sub_parts(mask, auto, deep, capacity_at_leg, **kw):
+    """add_salient_parts with capacity 1 everywhere but on the edges where the leg meets the plate."""
+    graph = S.grid_graph(mask)
+    rows, cols = graph
+    at_leg = (deep[rows] == 2) != (deep[cols] == 2)
+    capacities = np.where(at_leg, capacity_at_leg, 1.0)
+    return S.add_salient_parts(auto, deep, graph, capacities, S.shell_thickness(mask), **kw)
+
+
+def _leg_width(mask):
+    return 8 / np.sqrt(48 * S.shell_thickness(mask))  # 4 × 2 edges where it meets the plate, 48 nodes
+
+
+def test_a_part_bounded_by_a_concave_crease_is_split_off():
+    mask, _, auto, deep = _plate_with_leg()
+    labels, info = _sub_parts(mask, auto, deep, capacity_at_leg=0.2)
+    # the leg is a region of its own; the plate's halves stay one region (the largest deep region of
+    # a region is never split off, and the other half's boundary lies on no crease: mean capacity
+    # (60 · 1 + 8 · 0.2) / 68 = 0.91)
+    leg = deep == 2
+    assert info["added"] == 1 and labels.max() == 1
+    assert np.all(labels[leg] == labels[leg][0]) and np.all(labels[~leg] != labels[leg][0])
+    (part,) = info["parts"]
+    assert part["nodes"] == 48 and part["capacity"] == pytest.approx(0.2)
+    assert part["width"] == pytest.approx(_leg_width(mask)) and part["width"] < 2.0
+
+
+@pytest.mark.parametrize("why", ["plain", "wide"])
+def test_a_deeper_region_that_is_no_part_stays(why):
+    mask, _, auto, deep = _plate_with_leg()
+    if why == "plain":  # no concave crease where the leg meets the plate (capacity 0.31 ≥ 0.3)
+        labels, info = _sub_parts(mask, auto, deep, capacity_at_leg=0.31)
+        assert _sub_parts(mask, auto, deep, capacity_at_leg=0.29)[1]["added"] == 1
+    else:  # its boundary too long for its area (asked for less than the leg's width)
+        width = _leg_width(mask)
+        labels, info = _sub_parts(mask, auto, deep, capacity_at_leg=0.2, max_width=width - 0.01)
+        assert _sub_parts(mask, auto, deep, capacity_at_leg=0.2, max_width=width + 0.01)[1]["added"] == 1
+    assert info["added"] == 0 and labels.max() == 0
+
+
+def test_a_deeper_region_is_split_off_only_inside_the_region_holding_most_of_it():
+    mask, x, _, deep = _plate_with_leg()
+    leg = deep == 2
+    # the automatic boundary crosses the leg at x = 34: 32 of its 48 nodes lie in region 0, which
+    # holds it; those become a region, the 16 beyond stay in region 1
+    auto = (x >= 34).astype(np.int64)
+    labels, info = _sub_parts(mask, auto, deep, capacity_at_leg=0.2)
+    assert info["added"] == 1 and info["parts"][0]["nodes"] == 32 and labels.max() == 2
+    assert np.unique(labels[leg & (x < 34)]).size == 1 and np.unique(labels[leg]).size == 2
+    # at x = 32 most of the leg lies in region 1, where it is the only deep region: nothing to add
+    labels, info = _sub_parts(mask, (x >= 32).astype(np.int64), deep, capacity_at_leg=0.2)
+    assert info["added"] == 0 and labels.max() == 1
+
+
 def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_values(dumbbell_pipeline):
     """open_shell only matters where Ω encloses nothing; on the dumbbell's closed shell both values
     give the one channel, computed once."""
