@@ -783,6 +783,11 @@ def test_a_part_bounded_by_a_concave_crease_is_split_off():
     (part,) = info["parts"]
     assert part["nodes"] == 48 and part["capacity"] == pytest.approx(0.2)
     assert part["width"] == pytest.approx(_leg_width(mask)) and part["width"] < 2.0
+    # with the plate one deep region, its boundary is the leg's crease too (and short for its area):
+    # it is the region's largest, which stays the region, so still one part is added
+    plate_and_leg = np.where(deep == 2, 2, 0)
+    labels, info = _sub_parts(mask, auto, plate_and_leg, capacity_at_leg=0.2)
+    assert info["added"] == 1 and info["parts"][0]["nodes"] == 48 and labels.max() == 1
 
 
 @pytest.mark.parametrize("why", ["plain", "wide"])
