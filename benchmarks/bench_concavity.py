@@ -40,12 +40,10 @@ from volseg.evaluate import (
     BenchmarkConfig,
     StageCache,
     _default_psb_dir,
-    _mean_metrics,
     _stages,
-    face_segmentation,
     load_models,
     noisy_points,
-    score_segmentation,
+    score_point_labels,
 )
 from volseg.creases import crease_capacities, outward_normals, solid_of_shell
 from volseg.metrics import MeshMetricsContext
@@ -117,7 +115,7 @@ def _one(task) -> dict:
     humans = [context.prepare(h) for h in model.human]
 
     def score(labels):
-        metrics = _mean_metrics(score_segmentation(context, face_segmentation(model.mesh, labels), humans))
+        metrics = score_point_labels(context, model.mesh, labels, humans)
         return {**metrics, "K": float(np.unique(labels).size)}
 
     out = {"no refinement": score(base)}

@@ -19,12 +19,10 @@ from volseg.evaluate import (
     BenchmarkConfig,
     StageCache,
     _default_psb_dir,
-    _mean_metrics,
     _stages,
     default_cache_dir,
-    face_segmentation,
     load_models,
-    score_segmentation,
+    score_point_labels,
 )
 from volseg.metrics import MeshMetricsContext
 from volseg.segment import segment_eigenfunctions_many
@@ -41,8 +39,7 @@ def _one(task) -> dict:
     results = segment_eigenfunctions_many(dens, eig, params, ks)
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
-    return {str(k): _mean_metrics(score_segmentation(context, face_segmentation(model.mesh, r.labels), humans))
-            for k, r in zip(ks, results)}
+    return {str(k): score_point_labels(context, model.mesh, r.labels, humans) for k, r in zip(ks, results)}
 
 
 def _mean(values) -> float:

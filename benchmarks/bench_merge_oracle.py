@@ -30,21 +30,15 @@ from volseg.evaluate import (
     BenchmarkConfig,
     StageCache,
     _default_psb_dir,
-    _mean_metrics,
     _stages,
     default_cache_dir,
-    face_segmentation,
     load_models,
-    score_segmentation,
+    score_point_labels,
 )
 from volseg.metrics import MeshMetricsContext
 from volseg.segment import _StageContext, segment_eigenfunctions_many
 
 OBJECTIVE = ("RI_error", "HD")
-
-
-def _score(context, humans, mesh, labels) -> dict:
-    return _mean_metrics(score_segmentation(context, face_segmentation(mesh, labels), humans))
 
 
 def _objective(scores: dict) -> float:
@@ -55,7 +49,7 @@ def _oracle_merges(context, humans, mesh, point_labels, node_labels, graph) -> t
     """Greedy merges of adjacent regions that lower RI error + HD most; (scores, regions left, merges)."""
     point_labels, node_labels = point_labels.copy(), node_labels.copy()
     rows, cols = graph
-    current = _score(context, humans, mesh, point_labels)
+    current = score_point_labels(context, mesh, point_labels, humans)
     merges = 0
     while True:
         a_of, b_of = node_labels[rows], node_labels[cols]
@@ -63,7 +57,7 @@ def _oracle_merges(context, humans, mesh, point_labels, node_labels, graph) -> t
         pairs = set(zip(np.minimum(a_of, b_of)[cut].tolist(), np.maximum(a_of, b_of)[cut].tolist()))
         best = None
         for a, b in sorted(pairs):
-            scores = _score(context, humans, mesh, np.where(point_labels == b, a, point_labels))
+            scores = score_point_labels(context, mesh, np.where(point_labels == b, a, point_labels), humans)
             if best is None or _objective(scores) < _objective(best[2]):
                 best = (a, b, scores)
         if best is None or _objective(best[2]) >= _objective(current) - 1e-6:
@@ -91,7 +85,7 @@ def _one(task) -> dict:
     for name, params in (("auto", auto), ("over", over)):
         res = segment_eigenfunctions_many(dens, eig, params, ["auto"])[0]
         labels = np.asarray(res.labels, dtype=np.int64)
-        out[name] = dict(_score(context, humans, model.mesh, labels), K=float(np.unique(labels).size))
+        out[name] = dict(score_point_labels(context, model.mesh, labels, humans), K=float(np.unique(labels).size))
         merged, k_left, _ = _oracle_merges(context, humans, model.mesh, labels,
                                            np.asarray(res.node_labels, dtype=np.int64)[ctx.order], ctx.node_graph)
         out[name + "+oracle"] = dict(merged, K=float(k_left))

@@ -70,6 +70,7 @@ __all__ = [
     "load_models",
     "noisy_points",
     "face_segmentation",
+    "score_point_labels",
     "score_segmentation",
     "evaluate_model",
     "run_benchmark",
@@ -421,6 +422,13 @@ def score_segmentation(context: MeshMetricsContext, faces: np.ndarray, reference
     """The PSB metrics of one face segmentation against each reference (prepared or raw labels)."""
     evaluated = context.prepare(faces)
     return [evaluate_pair(context, evaluated, ref) for ref in references]
+
+
+def score_point_labels(context: MeshMetricsContext, mesh: TriMesh, point_labels: np.ndarray,
+                       references: Sequence) -> dict:
+    """The PSB metrics of one labelling of the mesh's vertices, averaged over the references: the
+    benchmark's pipeline (:func:`face_segmentation`, :func:`score_segmentation`, the mean)."""
+    return _mean_metrics(score_segmentation(context, face_segmentation(mesh, point_labels), references))
 
 
 def evaluate_model(
@@ -808,9 +816,7 @@ def render_model(
     points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
     dens, eig, _ = _stages(points, config, cache)
     seg = segment_eigenfunctions(dens, eig, config.segmentation.model_copy(update={"regions": "auto"}))
-    context = MeshMetricsContext(model.mesh)
-    faces = face_segmentation(model.mesh, seg.labels)
-    m = _mean_metrics(score_segmentation(context, faces, model.human))
+    m = score_point_labels(MeshMetricsContext(model.mesh), model.mesh, seg.labels, model.human)
     title = (f"PSB {model.model_id} ({model.category}), {config.eigen.method}: K = {len(seg.regions)}, "
              f"1−RI {m['RI_error']:.3f}, Hamming {m['HD']:.3f}")
     return render_figure(points, seg.labels, eig.point_values, path, title, human=human_point_labels(model))

@@ -1555,7 +1555,7 @@ def add_salient_parts(
             rest = in_region & ~part
             cut = (part[rows] & rest[cols]) | (rest[rows] & part[cols])
             n_cut = int(np.count_nonzero(cut))
-            if n_cut == 0 or not rest.any():
+            if n_cut == 0:  # touches nothing else of its region (no rest, or apart from it)
                 continue
             capacity = float(caps[cut].mean())
             width = n_cut / np.sqrt(np.count_nonzero(part) * max(shell, 1e-12))
@@ -1646,6 +1646,11 @@ class _StageContext:
     def node_graph(self) -> tuple[np.ndarray, np.ndarray]:
         """:func:`grid_graph` of Ω (C order of the nodes)."""
         return grid_graph(self.mask)
+
+    @cached_property
+    def shell(self) -> float:
+        """:func:`shell_thickness` of Ω (the part merge and the sub-parts read lengths and areas off it)."""
+        return shell_thickness(self.mask)
 
     @cached_property
     def solid(self) -> np.ndarray | None:
@@ -1772,7 +1777,7 @@ def _merge_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.nd
         info["reason"] = _NOTHING_ENCLOSED
         return labels, info
     merged, stats = merge_non_part_boundaries(
-        labels, ctx.node_graph, capacities, found[1], shell_thickness(ctx.mask),
+        labels, ctx.node_graph, capacities, found[1], ctx.shell,
         params.part_merge_crease, params.part_merge_thickness_ratio, params.part_merge_width)
     info.update(applied=True, merged=stats["merged"], pairs=stats["pairs"], seconds=time.perf_counter() - t0)
     return merged, info
@@ -1799,7 +1804,7 @@ def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.
     deep, _ = _renumber(deep_codes)
     deep, _ = _refine(ctx, params, deep)
     info["deep_regions"] = int(deep.max()) + 1
-    added, stats = add_salient_parts(labels, deep, ctx.node_graph, capacities, shell_thickness(ctx.mask),
+    added, stats = add_salient_parts(labels, deep, ctx.node_graph, capacities, ctx.shell,
                                      params.sub_part_crease, params.sub_part_width)
     info.update(applied=True, added=stats["added"], parts=stats["parts"], seconds=time.perf_counter() - t0)
     return added, info
