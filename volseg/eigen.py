@@ -223,6 +223,70 @@ def _finalise(stiffness, mass, vals, vecs, k):
     return theta, vecs
 
 
+def canonical_null_space(
+    stiffness: sp.spmatrix, mass: sp.spmatrix, vals: np.ndarray, vecs: np.ndarray, tol: float = 1e-9
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Eigenvectors of a multiple zero eigenvalue in a basis fixed by the shape, not by the solver.
+
+    A shape in ``c`` pieces (unconnected parts of the stiffness matrix's graph) has a
+    ``c``-fold zero eigenvalue whose eigenspace holds the functions constant on each
+    piece.  A solver returns *some* orthonormal basis of it, and which one turns on
+    round-off: a change in the last bit of the input, the library version or the
+    order of the unknowns rotates it, and the segmentation (which scales every mode
+    to unit RMS on its own) moves with it — a PSB bearing's Cut Discrepancy went from
+    0.48 to 0.56 between two runs of the same points.  This replaces the ``z``
+    leading eigenvectors whose |λ| is below ``tol`` × the median diagonal ratio of
+    the matrices by the constant, then the indicator of each piece, largest mass
+    first (ties: the piece holding the lowest unknown), mass-orthonormalised in that
+    order by Gram–Schmidt — the same functions on every run.
+
+    Parameters
+    ----------
+    stiffness : (n, n) sparse, symmetric positive semi-definite
+    mass : (n, n) sparse, symmetric positive definite
+    vals : (k,) float64, ascending
+    vecs : (n, k) float64, mass-orthonormal
+
+    Returns
+    -------
+    vals, vecs
+        Copies with the ``z`` zero modes replaced (their eigenvalues set to 0).
+    replaced : int
+        ``z``; 0 when fewer than two eigenvalues are zero, or when the stiffness has fewer
+        pieces than zero eigenvalues (a kernel not made of the pieces' constants: left
+        as the solver gave it, with a warning).
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    vals = np.asarray(vals, dtype=np.float64)
+    ratio = float(np.median(stiffness.diagonal() / mass.diagonal()))
+    zero = np.abs(vals) <= tol * ratio
+    z = int(np.argmin(zero)) if not zero.all() else int(zero.size)
+    if z < 2:
+        return vals, vecs, 0
+    pattern = sp.csr_matrix(stiffness, copy=True)
+    pattern.data = (pattern.data != 0).astype(np.float64)
+    pattern.eliminate_zeros()
+    count, piece = connected_components(pattern, directed=False)
+    if count < z:
+        log.warning("%d zero eigenvalues but %d pieces: the kernel is left as the solver gave it", z, count)
+        return vals, vecs, 0
+    unit_mass = np.asarray(mass @ np.ones(mass.shape[0])).ravel()
+    piece_mass = np.bincount(piece, weights=unit_mass, minlength=count)
+    order = np.argsort(-piece_mass, kind="stable")  # pieces are numbered by their lowest unknown
+    basis = [_constant_vector(mass)]
+    for p in order[: z - 1]:
+        e = (piece == p).astype(np.float64)
+        for _ in range(2):  # Gram–Schmidt twice: orthogonal to round-off
+            for b in basis:
+                e -= (b @ (mass @ e)) * b
+        basis.append(e / np.sqrt(e @ (mass @ e)))
+    vals, vecs = vals.copy(), np.array(vecs, dtype=np.float64, copy=True)
+    vecs[:, :z] = np.column_stack(basis)
+    vals[:z] = 0.0
+    return vals, vecs, z
+
+
 def _norm_inf(matrix: sp.spmatrix) -> float:
     return float(abs(matrix).sum(axis=1).max())
 
@@ -387,6 +451,7 @@ def _solve_with(solver, stiffness, mass, params, k, progress):
         raise ValueError(solver)
     t2 = time.perf_counter()
     vals, vecs = _finalise(stiffness, mass, np.asarray(vals), np.asarray(vecs), k)
+    vals, vecs, canonical = canonical_null_space(stiffness, mass, vals, vecs)
     res = residuals(stiffness, mass, vals, vecs)
     info.update(
         {
@@ -394,6 +459,7 @@ def _solve_with(solver, stiffness, mass, params, k, progress):
             "seconds_factor": t1 - t0,
             "seconds_iterate": t2 - t1,
             "max_residual": float(res[1:].max()),
+            "canonical_zero_modes": int(canonical),
         }
     )
     worst = float(res[1:].max()) if k > 1 else 0.0

@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
-from .eigen import _start_vector
+from .eigen import _start_vector, canonical_null_space
 from .errors import NumericalError
 from .params import EigenParams
 
@@ -87,7 +87,8 @@ def surface_eigenpairs(stiffness: sp.spmatrix, mass: sp.spmatrix, k: int) -> tup
 
     ARPACK in shift-invert mode about a small negative shift (so that ``L − σM`` is
     positive definite however many zero modes there are); the constant mode comes
-    first with λ0 ≈ 0.
+    first with λ0 ≈ 0.  The zero modes of a cloud in pieces come in the basis of
+    :func:`volseg.eigen.canonical_null_space` (the constant, then the pieces' indicators).
     """
     n = stiffness.shape[0]
     if k >= n:
@@ -102,7 +103,10 @@ def surface_eigenpairs(stiffness: sp.spmatrix, mass: sp.spmatrix, k: int) -> tup
     vals, vecs = vals[order], vecs[:, order]
     vals = np.where(np.abs(vals) < 1e-9 * scale, 0.0, vals)
     norms = np.sqrt(np.einsum("ij,i,ij->j", vecs, diag_m, vecs))
-    return vals, vecs / norms
+    # a cloud in pieces: the zero modes in the pieces' own basis, not in whatever rotation
+    # of it ARPACK's round-off picked (see canonical_null_space)
+    vals, vecs, _ = canonical_null_space(stiffness, mass, vals, vecs / norms)
+    return vals, vecs
 
 
 def compute_surface_eigen(dens, params: EigenParams = EigenParams(method="surface"), progress: Progress | None = None):

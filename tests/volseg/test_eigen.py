@@ -334,3 +334,83 @@ def test_the_eigen_stage_is_bitwise_repeatable():
     assert first.stats["unknowns"] > 15000  # large enough for MKL to use its threads
     assert np.array_equal(first.eigenvalues, second.eigenvalues)
     assert np.array_equal(first.node_values, second.node_values)
+
+
+def _three_pieces():
+    """Three spheres far apart, of 1200, 800 and 500 points (radii 1, 0.8, 0.6): masses differ."""
+    return [shapes.fibonacci_sphere(1200), shapes.fibonacci_sphere(800, 0.8, (6.0, 0.0, 0.0)),
+            shapes.fibonacci_sphere(500, 0.6, (0.0, 6.0, 0.0))]
+
+
+def _assert_pieces_basis(values, sizes):
+    """Mode 0 constant; mode 1 constant on the largest piece and one other constant on the rest;
+    mode 2 zero on the largest piece — the basis of canonical_null_space, up to round-off."""
+    piece = np.repeat(np.arange(len(sizes)), sizes)
+    scale = np.abs(values[:, :3]).max()
+    assert np.ptp(values[:, 0]) < 1e-8 * scale
+    for j, constant_on in ((1, [[0], [1, 2]]), (2, [[0], [1], [2]])):
+        for group in constant_on:
+            assert np.ptp(values[np.isin(piece, group), j]) < 1e-6 * scale
+    assert np.abs(values[piece == 0, 2]).max() < 1e-6 * scale
+    assert values[piece == 0, 1][0] > 0 and values[piece == 1, 2][0] > 0
+
+
+def test_the_zero_modes_of_a_cloud_in_pieces_are_the_pieces_indicators_largest_first():
+    # a c-fold zero eigenvalue: the solver returns any rotation of the pieces' constants, and
+    # which one turned on round-off (a PSB bearing's segmentation moved between two runs);
+    # canonical_null_space fixes the basis
+    parts = _three_pieces()
+    dens = compute_density(np.concatenate(parts))
+    eig = compute_eigen(dens, EigenParams(k=6))
+    _assert_pieces_basis(eig.point_values, [len(p) for p in parts])
+    assert np.all(eig.eigenvalues[:3] == 0.0) and eig.eigenvalues[3] > 0
+    assert eig.stats["canonical_zero_modes"] == 3
+    assert eig.stats["max_residual"] < 1e-8
+
+
+def test_the_surface_zero_modes_do_not_depend_on_the_order_of_the_points():
+    pytest.importorskip("robust_laplacian")
+    from volseg.surface import surface_eigenpairs, surface_laplacian
+
+    parts = _three_pieces()
+    pts = np.concatenate(parts)
+    perm = np.random.default_rng(3).permutation(len(pts))
+    vals, vecs = surface_eigenpairs(*surface_laplacian(pts), k=6)
+    pvals, pvecs = surface_eigenpairs(*surface_laplacian(pts[perm]), k=6)
+    back = np.empty_like(pvecs)
+    back[perm] = pvecs
+    assert np.all(vals[:3] == 0.0) and np.all(pvals[:3] == 0.0)
+    _assert_pieces_basis(vecs, [len(p) for p in parts])
+    assert np.abs(back[:, :3] - vecs[:, :3]).max() < 1e-8 * np.abs(vecs[:, :3]).max()
+
+
+def test_canonical_null_space_undoes_any_rotation_of_the_kernel_and_keeps_a_kernel_it_cannot_explain():
+    from volseg.eigen import canonical_null_space
+
+    # three path graphs of 5, 3 and 4 nodes: a 3-fold zero eigenvalue; unit mass
+    blocks = []
+    for n in (5, 3, 4):
+        adj = sp.diags([np.ones(n - 1), np.ones(n - 1)], [-1, 1])
+        blocks.append(sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj)
+    stiffness, mass = sp.block_diag(blocks).tocsr(), sp.identity(12, format="csr")
+    vals, vecs = scipy.linalg.eigh(stiffness.toarray())
+    vals[:3] = [1e-15, -2e-16, 3e-16]
+    results = []
+    for seed in (0, 1):  # two different orthonormal bases of the kernel
+        rot = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))[0]
+        rotated = vecs.copy()
+        rotated[:, :3] = vecs[:, :3] @ rot
+        results.append(canonical_null_space(stiffness, mass, vals, rotated))
+    (v0, f0, z0), (v1, f1, z1) = results
+    assert z0 == z1 == 3 and np.all(v0[:3] == 0.0) and np.array_equal(v0[3:], vals[3:])
+    assert np.allclose(f0, f1, atol=1e-12)
+    assert np.allclose(f0[:, :3].T @ f0[:, :3], np.eye(3), atol=1e-12)  # still orthonormal
+    assert np.allclose(f0[:, 0], 1 / np.sqrt(12))
+    assert np.ptp(f0[5:, 1]) < 1e-12 and f0[0, 1] > 0  # the largest piece (5 nodes) against the rest
+    assert np.abs(f0[:5, 2]).max() < 1e-12 and np.ptp(f0[8:, 2]) < 1e-12 and f0[8, 2] > 0  # then the 4-node piece
+    # a connected matrix with a 2-fold kernel that is not made of pieces' constants: left alone
+    q = np.linalg.qr(np.random.default_rng(2).standard_normal((6, 2)))[0]
+    dense = sp.csr_matrix(np.eye(6) - q @ q.T)
+    dvals, dvecs = np.linalg.eigh(dense.toarray())
+    same_vals, same_vecs, z = canonical_null_space(dense, sp.identity(6, format="csr"), dvals, dvecs)
+    assert z == 0 and np.array_equal(same_vecs, dvecs)
