@@ -264,10 +264,9 @@ def canonical_null_space(
     z = int(np.argmin(zero)) if not zero.all() else int(zero.size)
     if z < 2:
         return vals, vecs, 0
-    pattern = sp.csr_matrix(stiffness, copy=True)
-    pattern.data = (pattern.data != 0).astype(np.float64)
-    pattern.eliminate_zeros()
-    count, piece = connected_components(pattern, directed=False)
+    # the pieces of the matrix's graph (a stored zero counts as an edge: at worst two pieces
+    # count as one, and the kernel is then left alone below)
+    count, piece = connected_components(stiffness, directed=False)
     if count < z:
         log.warning("%d zero eigenvalues but %d pieces: the kernel is left as the solver gave it", z, count)
         return vals, vecs, 0

@@ -511,7 +511,8 @@ def stage_key(*parts: str) -> str:
 #: code changes a stage's results for the same parameters, so that stores and caches made
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
-STAGE_REVISIONS = {"grid": "1", "eigen": "2", "segmentation": "5"}
+#: eigen 3: the zero modes of a shape in pieces in a fixed basis (volseg.eigen.canonical_null_space).
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "5"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:
