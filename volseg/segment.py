@@ -943,7 +943,17 @@ class _RecursiveSplitter:
     a region.  The gain of the split is the drop of the energy.  At every step the
     region with the largest gain is split (greedy divisive clustering), and each step's
     partition is kept, so one run serves every K.
+
+    A region's split is solved only when it could be the best: no split gains more than
+    the region's own data term (``data_weight`` × its SSE; the parts' terms and the cut
+    are ≥ 0), so the regions are visited in decreasing order of that bound and the visit
+    stops at the first whose bound is below the best gain found.  The choice is exactly
+    the exhaustive one (ties included: equal gains go to the lowest region id); the
+    regions that never come close (most leaves of a deep hierarchy) are never solved.
     """
+
+    #: False: solve every region's split (the exhaustive search, the tests' reference)
+    prune = True
 
     def __init__(self, feats: np.ndarray, mask: np.ndarray, phi: np.ndarray, params: SegmentationParams,
                  merge_columns: int | None = None, graph: tuple[np.ndarray, np.ndarray] | None = None):
@@ -980,6 +990,8 @@ class _RecursiveSplitter:
             self.labels[nodes] = r
         self._next_id = len(self.regions)
         self._candidates: dict[int, _Candidate | None] = {}
+        self._bounds: dict[int, float] = {}  # data_weight × SSE of each region: no split gains more
+        self.solved = 0  # split problems solved
 
     # ---------------------------------------------------------------- one split
     def _candidate(self, r: int) -> _Candidate | None:
@@ -989,8 +1001,26 @@ class _RecursiveSplitter:
         cand = None
         if nodes.size >= 2 * self.min_nodes:
             cand = self._split(nodes)
+            self.solved += 1
         self._candidates[r] = cand
         return cand
+
+    def _bound(self, r: int) -> float:
+        if r not in self._bounds:
+            self._bounds[r] = self.data_weight * _sse(self.feats[self.regions[r]])
+        return self._bounds[r]
+
+    def _best(self) -> tuple[int | None, _Candidate | None]:
+        """The region whose split gains most (lowest id among equal gains) and that split."""
+        order = sorted(self.regions, key=lambda r: (-self._bound(r), r)) if self.prune else sorted(self.regions)
+        best_r, best = None, None
+        for r in order:
+            if self.prune and best is not None and self._bound(r) < best.gain:
+                break  # every region after this one has a bound, hence a gain, below best's
+            c = self._candidate(r)
+            if c is not None and (best is None or c.gain > best.gain or (c.gain == best.gain and r < best_r)):
+                best_r, best = r, c
+        return best_r, best
 
     def _split(self, nodes: np.ndarray) -> _Candidate | None:
         p = self.params
@@ -1089,11 +1119,7 @@ class _RecursiveSplitter:
                 auto_state = len(states) - 1
             if n_regions >= target and (not auto or auto_state is not None):
                 break
-            best_r, best = None, None
-            for r in sorted(self.regions):
-                c = self._candidate(r)
-                if c is not None and (best is None or c.gain > best.gain):
-                    best_r, best = r, c
+            best_r, best = self._best()
             if auto and auto_state is None and (best is None or best.gain < limit):
                 auto_state = len(states) - 1
                 if n_regions >= target:
@@ -1102,6 +1128,7 @@ class _RecursiveSplitter:
                 break
             del self.regions[best_r]
             self._candidates.pop(best_r, None)
+            self._bounds.pop(best_r, None)
             for q in best.parts:
                 self.regions[self._next_id] = q
                 self.labels[q] = self._next_id
@@ -2021,6 +2048,7 @@ def segment_eigenfunctions_many(
                 "algorithm": "recursive",
                 "energies": energy[: s + 1],
                 "iterations": splitter.iterations,
+                "split_solves": splitter.solved,
                 "stop_reason": reason,
                 "splits": s,
                 "merges": merges,

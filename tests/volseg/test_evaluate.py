@@ -150,6 +150,25 @@ def test_many_shares_one_hierarchy_and_matches_single_runs(chains):
     assert [len(r.regions) for r in many[:2]] == [3, 5]
 
 
+def test_the_pruned_search_for_the_best_split_is_the_exhaustive_one_with_fewer_solves(chains, monkeypatch):
+    # a split never gains more than its region's data term, so regions whose term is below the best
+    # gain found need no solve; the hierarchy, the automatic K and the deep partition of the
+    # sub-parts (40 regions) must be exactly those of the exhaustive search
+    from volseg.segment import _RecursiveSplitter
+
+    _, dens, eig = chains[5]
+    params = SegmentationParams(algorithm="recursive", sub_part_max_regions=24)
+    requests = [2, 7, 12, "auto"]
+    pruned = segment_eigenfunctions_many(dens, eig, params, requests)
+    monkeypatch.setattr(_RecursiveSplitter, "prune", False)
+    exhaustive = segment_eigenfunctions_many(dens, eig, params, requests)
+    for a, b in zip(pruned, exhaustive):
+        assert np.array_equal(a.labels, b.labels) and np.array_equal(a.node_labels, b.node_labels)
+        assert a.stats["split_gains"] == b.stats["split_gains"]
+    assert pruned[-1].stats["sub_parts"]["deep_regions"] == exhaustive[-1].stats["sub_parts"]["deep_regions"]
+    assert pruned[-1].stats["split_solves"] < 0.8 * exhaustive[-1].stats["split_solves"]
+
+
 # --------------------------------------------------------------------------- coherent parts
 
 
