@@ -203,6 +203,11 @@ class Segmentation(BaseModel):
                             "(regions 'auto' only): enabled, applied (false with a reason when Ω encloses nothing "
                             "and open_shell is 'skip'), added (parts), deep_regions, parts (capacity, width, nodes "
                             "of each) (docs/method.md §7).")
+    omega_pieces: dict | None = Field(
+        None, description="The connected pieces of Ω: pieces, pieces_as_regions (those of at least "
+        "min_region_fraction of its nodes: recursive splits start from them, so no region spans two), "
+        "largest_fraction.  More than one piece on a single object means gaps in the sampling wider than the "
+        "points' Gaussians reach (docs/method.md §6); null for results stored by an older version.")
     seconds: float = Field(ge=0, description="Time of the segmentation stage.")
 
 

@@ -363,6 +363,9 @@ def cmd_segment(a) -> int:
     if sp.get("applied") and sp.get("added"):
         n_a = sp["added"]
         coherent += f"; {n_a} part{'' if n_a == 1 else 's'} bounded by concave creases added"
+    op = seg.stats.get("omega_pieces") or {}
+    if op.get("pieces_as_regions", 1) > 1:
+        coherent += f"; Ω in {op['pieces_as_regions']} separate pieces (gaps in the sampling?)"
     th = seg.stats.get("thickness", {})
     features = f"modes {seg.modes}"
     if th.get("applied"):

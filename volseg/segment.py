@@ -1680,6 +1680,14 @@ class _StageContext:
         return shell_thickness(self.mask)
 
     @cached_property
+    def piece_sizes(self) -> np.ndarray:
+        """Nodes of each connected piece of Ω (6-neighbourhood), largest first."""
+        from scipy import ndimage
+
+        comp, count = ndimage.label(self.mask, structure=ndimage.generate_binary_structure(3, 1))
+        return np.sort(np.bincount(comp[self.mask], minlength=count + 1)[1:])[::-1]
+
+    @cached_property
     def solid(self) -> np.ndarray | None:
         """:func:`solid_of_shell` of Ω; None when Ω encloses nothing."""
         return solid_of_shell(self.mask)
@@ -1837,6 +1845,31 @@ def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.
     return added, info
 
 
+def _omega_pieces(ctx: _StageContext, params: SegmentationParams) -> dict:
+    """How many pieces Ω falls into, and how many are large enough to be regions of their own.
+
+    Recursive splits start from the pieces of at least ``min_region_fraction`` of Ω's nodes
+    (smaller ones go with the largest), so no region spans two of them; with Algorithms 1/2
+    the level sets see them only through the eigenfunctions (a constant on each piece).  Where
+    the cloud is one object, pieces mean gaps in its sampling wider than the points'
+    Gaussians reach (PSB Bearing 353: vertices on the rims of cylinders only, 14 pieces), so
+    a job says so instead of returning regions that follow the gaps without a word.
+    """
+    sizes = ctx.piece_sizes
+    min_nodes = max(int(np.ceil(params.min_region_fraction * ctx.omega_index.size)), 1)
+    info = {
+        "pieces": int(sizes.size),
+        "pieces_as_regions": int(max(np.count_nonzero(sizes >= min_nodes), 1)),
+        "largest_fraction": float(sizes[0] / ctx.omega_index.size) if sizes.size else 0.0,
+    }
+    if info["pieces_as_regions"] > 1:
+        log.warning(
+            "Ω falls into %d pieces (%d of at least %d nodes, the largest %.0f %% of Ω); on a single object "
+            "this means gaps in the sampling wider than the points' Gaussians reach",
+            info["pieces"], info["pieces_as_regions"], min_nodes, 100 * info["largest_fraction"])
+    return info
+
+
 def _finish(
     ctx: _StageContext,
     params: SegmentationParams,
@@ -1904,6 +1937,7 @@ def _finish(
         "refine": refine,
         "part_merge": part_merge,
         "sub_parts": sub_parts,
+        "omega_pieces": _omega_pieces(ctx, params),
         **{key: value for key, value in solve.items() if key not in ("algorithm", "energies", "iterations", "stop_reason")},
         **seconds,
         "seconds_map": t1 - t0,

@@ -92,6 +92,8 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     # two regions asked for: the part merge (automatic K only) is off and merged nothing
     assert seg["part_merge"] == {"enabled": False, "applied": False, "merged": 0}
     assert seg["sub_parts"] == {"enabled": False, "applied": False, "added": 0}
+    # the dumbbell is one object, sampled without gaps: Ω is one piece
+    assert seg["omega_pieces"] == {"pieces": 1, "pieces_as_regions": 1, "largest_fraction": 1.0}
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

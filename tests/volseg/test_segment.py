@@ -827,3 +827,36 @@ def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_val
     filled = ctx.thickness(20, "local", "as-filled")
     assert skip is filled and len(ctx._thickness) == 1
     assert skip[1].shape == (int(np.count_nonzero(ctx.mask)),) and np.all(skip[1] > 0)
+
+
+def test_a_cloud_in_pieces_is_reported_and_a_cloud_in_one_is_not(dumbbell_pipeline, caplog):
+    # three spheres far apart (1200, 800 and 20 points): Ω in three pieces, the smallest under
+    # min_region_fraction of its nodes, so two pieces are regions of their own; the dumbbell is one
+    import logging
+
+    from volseg import shapes
+    from volseg.pipeline import compute_density, compute_segmentation
+
+    pts = np.concatenate([shapes.fibonacci_sphere(1200), shapes.fibonacci_sphere(800, 0.8, (6.0, 0.0, 0.0)),
+                          shapes.fibonacci_sphere(20, 0.02, (0.0, 6.0, 0.0))])
+    dens = compute_density(pts)
+    eig = _eigen_or_skip(dens, 6)
+    mask = dens.phi >= 1.0
+    with caplog.at_level(logging.WARNING, logger="volseg.segment"):
+        res = compute_segmentation(dens, eig, SegmentationParams(regions=3, algorithm="recursive"))
+    info = res.stats["omega_pieces"]
+    from scipy import ndimage
+
+    comp, count = ndimage.label(mask)
+    sizes = np.sort(np.bincount(comp[mask])[1:])[::-1]
+    assert count == 3 and info["pieces"] == 3
+    assert sizes[2] < 0.005 * mask.sum() <= sizes[1]  # the small sphere is below min_region_fraction
+    assert info["pieces_as_regions"] == 2
+    assert info["largest_fraction"] == pytest.approx(sizes[0] / mask.sum())
+    assert any("Ω falls into 3 pieces (2 of at least" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    _, ddens, deig = dumbbell_pipeline
+    with caplog.at_level(logging.WARNING, logger="volseg.segment"):
+        one = compute_segmentation(ddens, deig, SegmentationParams(regions=2))
+    assert one.stats["omega_pieces"] == {"pieces": 1, "pieces_as_regions": 1, "largest_fraction": 1.0}
+    assert not any("pieces" in r.getMessage() for r in caplog.records)
