@@ -368,7 +368,11 @@ class _Fidelity:
         """Means of the partition ``labels`` (previous mean kept for an empty region); (k, n) distances."""
         k, ft = self.k, self.ft
         counts = np.bincount(labels, minlength=k).astype(np.float64)
-        sums = np.stack([np.bincount(labels, weights=f, minlength=k) for f in ft], axis=1)
+        # the sums of every feature over every region as one matrix product (one BLAS call, not Π
+        # bincounts: the update runs once per iteration of every split)
+        member = np.zeros((labels.shape[0], k))
+        member[np.arange(labels.shape[0]), labels] = 1.0
+        sums = (ft @ member).T
         means = sums / np.maximum(counts, 1.0)[:, None]
         empty = counts == 0
         if np.any(empty):

@@ -860,3 +860,19 @@ def test_a_cloud_in_pieces_is_reported_and_a_cloud_in_one_is_not(dumbbell_pipeli
         one = compute_segmentation(ddens, deig, SegmentationParams(regions=2))
     assert one.stats["omega_pieces"] == {"pieces": 1, "pieces_as_regions": 1, "largest_fraction": 1.0}
     assert not any("pieces" in r.getMessage() for r in caplog.records)
+
+
+def test_the_fidelity_means_and_distances_are_the_regions_own():
+    rng = np.random.default_rng(4)
+    feats = rng.standard_normal((500, 5))
+    weights = np.array([1.0, 2.0, 0.5, 1.5])
+    fid = S._Fidelity(feats, weights)
+    labels = rng.integers(0, 3, 500)  # region 3 empty
+    e = fid.update(labels)
+    for r in range(3):
+        assert np.allclose(fid.means[r], feats[labels == r].mean(axis=0), rtol=1e-12, atol=1e-14)
+        assert np.allclose(e[r], weights[r] * ((feats - fid.means[r]) ** 2).sum(axis=1), rtol=1e-12)
+    assert np.all(fid.means[3] > np.abs(feats).max())  # no previous mean: one no node is close to
+    previous = fid.means[0].copy()
+    fid.update(np.where(labels == 0, 1, labels))  # region 0 empties: it keeps its mean
+    assert np.array_equal(fid.means[0], previous)
