@@ -190,13 +190,16 @@ def test_a_stage_that_keeps_crashing_fails_after_bounded_attempts(tmp_path, brok
 
 
 def test_warm_shutdown_mid_task_requeues_it(tmp_path, broker_url):
-    env = dict(FAST, VOLSEG_WORKER_SHUTDOWN_TIMEOUT="2")
+    # the eigensolve must outlast the soft-shutdown window: with spacing factor 0.7 and a 2 s window
+    # it once finished 1.998 s after "computing", inside the window, and the task was not requeued;
+    # a finer grid (about 1.6× the unknowns) and a 1 s window leave seconds of margin
+    env = dict(FAST, VOLSEG_WORKER_SHUTDOWN_TIMEOUT="1")
     a = live.LiveWorker(tmp_path / "a", broker_url, concurrency=1, **env).start()
     shared = {k: a.env[k] for k in ("VOLSEG_KEY_PREFIX", "VOLSEG_STORE")}
     b = None
     try:
         svc = _services(a.env)
-        rec = _submit(svc, seed=504, spec=dict(SLOW_SPEC, grid={"spacing_factor": 0.7}))
+        rec = _submit(svc, seed=504, spec=dict(SLOW_SPEC, grid={"spacing_factor": 0.6}))
         rec = _wait(svc, rec.id, _computing("eigensolve"), 120, "computing its eigensolve")
         t0 = time.monotonic()
         a.proc.send_signal(signal.SIGTERM)  # what `docker stop` / Compose sends
