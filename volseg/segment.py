@@ -924,6 +924,19 @@ def _cut_faces(volume: np.ndarray) -> int:
     return cut
 
 
+def _min_region_nodes(params: SegmentationParams, n: int) -> int:
+    """The fewest nodes a region (or a piece of Ω that starts as one) may have: ``min_region_fraction`` of ``n``."""
+    return max(int(np.ceil(params.min_region_fraction * n)), 1)
+
+
+def _pieces_of_mask(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """The connected piece (6-neighbourhood, 0-based) of every node of ``mask`` in C order, and their count."""
+    from scipy import ndimage
+
+    comp, count = ndimage.label(mask, structure=ndimage.generate_binary_structure(3, 1))
+    return comp[mask] - 1, int(count)
+
+
 @dataclass
 class _Candidate:
     """The best two-region split of one region: its energy gain and the resulting parts."""
@@ -960,7 +973,8 @@ class _RecursiveSplitter:
     prune = True
 
     def __init__(self, feats: np.ndarray, mask: np.ndarray, phi: np.ndarray, params: SegmentationParams,
-                 merge_columns: int | None = None, graph: tuple[np.ndarray, np.ndarray] | None = None):
+                 merge_columns: int | None = None, graph: tuple[np.ndarray, np.ndarray] | None = None,
+                 pieces: tuple[np.ndarray, int] | None = None):
         from scipy import ndimage
 
         self.feats = feats
@@ -971,15 +985,15 @@ class _RecursiveSplitter:
         self.params = params
         self.n = feats.shape[0]
         self.ijk = np.stack(np.nonzero(mask), axis=1).astype(np.int64)  # C order = feature order
-        self.min_nodes = max(int(np.ceil(params.min_region_fraction * self.n)), 1)
+        self.min_nodes = _min_region_nodes(params, self.n)
         self.total_sse = _sse(feats)
         self.data_weight = float(params.data_weight)
         self.iterations = 0
         self._ndimage = ndimage
         self._structure = ndimage.generate_binary_structure(3, 1)
-        # initial regions: the connected pieces of Ω; tiny ones go with the largest
-        comp, count = ndimage.label(mask, structure=self._structure)
-        comp = comp[mask] - 1
+        # initial regions: the connected pieces of Ω (the caller's, or labelled here); tiny ones go
+        # with the largest
+        comp, count = pieces if pieces is not None else _pieces_of_mask(mask)
         sizes = np.bincount(comp, minlength=count)
         big = np.flatnonzero(sizes >= self.min_nodes)
         if big.size == 0:
@@ -1660,6 +1674,7 @@ class _StageContext:
         self._graphs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._capacities: dict[float, np.ndarray | None] = {}
         self._thickness: dict[tuple[int, str, str], tuple[np.ndarray, np.ndarray] | None] = {}
+        self._omega_pieces: dict[int, dict] = {}
 
     def features(self, modes: Sequence[int], weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         raw = np.asarray(self.eig.node_values, dtype=np.float64)[:, list(modes)][self.order]
@@ -1684,12 +1699,17 @@ class _StageContext:
         return shell_thickness(self.mask)
 
     @cached_property
-    def piece_sizes(self) -> np.ndarray:
-        """Nodes of each connected piece of Ω (6-neighbourhood), largest first."""
-        from scipy import ndimage
+    def pieces(self) -> tuple[np.ndarray, int]:
+        """:func:`_pieces_of_mask` of Ω: the recursive splits start from these pieces, and every result
+        reports them (:func:`_omega_pieces`)."""
+        return _pieces_of_mask(self.mask)
 
-        comp, count = ndimage.label(self.mask, structure=ndimage.generate_binary_structure(3, 1))
-        return np.sort(np.bincount(comp[self.mask], minlength=count + 1)[1:])[::-1]
+    def omega_pieces(self, params: SegmentationParams) -> dict:
+        """:func:`_omega_pieces` for ``params``' ``min_region_fraction``, computed (and warned of) once."""
+        min_nodes = _min_region_nodes(params, self.omega_index.size)
+        if min_nodes not in self._omega_pieces:
+            self._omega_pieces[min_nodes] = _omega_pieces(self.pieces, self.omega_index.size, min_nodes)
+        return dict(self._omega_pieces[min_nodes])
 
     @cached_property
     def solid(self) -> np.ndarray | None:
@@ -1849,7 +1869,7 @@ def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.
     return added, info
 
 
-def _omega_pieces(ctx: _StageContext, params: SegmentationParams) -> dict:
+def _omega_pieces(pieces: tuple[np.ndarray, int], n: int, min_nodes: int) -> dict:
     """How many pieces Ω falls into, and how many are large enough to be regions of their own.
 
     Recursive splits start from the pieces of at least ``min_region_fraction`` of Ω's nodes
@@ -1858,13 +1878,16 @@ def _omega_pieces(ctx: _StageContext, params: SegmentationParams) -> dict:
     the cloud is one object, pieces mean gaps in its sampling wider than the points'
     Gaussians reach (PSB Bearing 353: vertices on the rims of cylinders only, 14 pieces), so
     a job says so instead of returning regions that follow the gaps without a word.
+
+    ``pieces`` is :func:`_pieces_of_mask` of Ω, ``n`` its number of nodes, ``min_nodes``
+    :func:`_min_region_nodes` of the parameters.
     """
-    sizes = ctx.piece_sizes
-    min_nodes = max(int(np.ceil(params.min_region_fraction * ctx.omega_index.size)), 1)
+    comp, count = pieces
+    sizes = np.bincount(comp, minlength=count)
     info = {
-        "pieces": int(sizes.size),
+        "pieces": int(count),
         "pieces_as_regions": int(max(np.count_nonzero(sizes >= min_nodes), 1)),
-        "largest_fraction": float(sizes[0] / ctx.omega_index.size) if sizes.size else 0.0,
+        "largest_fraction": float(sizes.max() / n) if count else 0.0,
     }
     if info["pieces_as_regions"] > 1:
         log.warning(
@@ -1941,7 +1964,7 @@ def _finish(
         "refine": refine,
         "part_merge": part_merge,
         "sub_parts": sub_parts,
-        "omega_pieces": _omega_pieces(ctx, params),
+        "omega_pieces": ctx.omega_pieces(params),
         **{key: value for key, value in solve.items() if key not in ("algorithm", "energies", "iterations", "stop_reason")},
         **seconds,
         "seconds_map": t1 - t0,
@@ -2053,7 +2076,7 @@ def segment_eigenfunctions_many(
         # channel counted it would outlive a merge of the two parts it joins
         merge_columns = len(modes) if thickness["applied"] else None
         splitter = _RecursiveSplitter(feats, ctx.mask, np.asarray(dens.phi, dtype=np.float64), p0, merge_columns,
-                                      ctx.node_graph)
+                                      ctx.node_graph, ctx.pieces)
         fixed = [int(requests[i].regions) for i in members if requests[i].regions != "auto"]
         auto = any(requests[i].regions == "auto" for i in members)
         states, gains, auto_state = splitter.run(
