@@ -153,7 +153,7 @@ def test_many_shares_one_hierarchy_and_matches_single_runs(chains):
 def test_the_pruned_search_for_the_best_split_is_the_exhaustive_one_with_fewer_solves(chains, monkeypatch):
     # a split never gains more than its region's data term, so regions whose term is below the best
     # gain found need no solve; the hierarchy, the automatic K and the deep partition of the
-    # sub-parts (40 regions) must be exactly those of the exhaustive search
+    # sub-parts (here at most 24 regions) must be exactly those of the exhaustive search
     from volseg.segment import _RecursiveSplitter
 
     _, dens, eig = chains[5]
