@@ -700,6 +700,98 @@ def result_table(result: dict | Sequence[dict], categories: str | None = "auto")
     return format_table(rows, cats)
 
 
+#: the metrics :func:`compare_results` compares (both consistency-error variants)
+COMPARE_METRICS = ("CD", "HD", "RI_error", "GCE_facecount", "LCE_facecount", "GCE_areaset", "LCE_areaset")
+COMPARE_HEADERS = {"CD": "CD", "HD": "HD", "RI_error": "1−RI", "GCE_facecount": "GCE (face count)",
+                   "LCE_facecount": "LCE (face count)", "GCE_areaset": "GCE (area)", "LCE_areaset": "LCE (area)"}
+
+
+def compare_results(
+    a: dict,
+    b: dict,
+    ids: Iterable[str] | None = None,
+    resamples: int = 10000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict:
+    """Paired comparison of two :func:`run_benchmark` results, model by model.
+
+    For each protocol both results hold and each metric, the per-model scores of ``a`` and
+    ``b`` are paired by model id (the models both scored, and where both values are defined:
+    CD can be undefined), and the mean difference ``a − b`` (negative: ``a`` better, every
+    metric is an error) is given with a percentile bootstrap interval over the models:
+    ``resamples`` draws of the models with replacement, the same draw for both results, so
+    that what the models have in common (a hard model is hard for both) cancels.  The
+    interval says how far the difference of the averages depends on which models the
+    benchmark happens to hold; it does not cover what a re-run on another grid would move
+    (``benchmarks/bench_grid_sensitivity.py``).
+
+    Parameters
+    ----------
+    a, b : dict
+        Results as :func:`run_benchmark` returns them (or their ``-o`` JSON).
+    ids : iterable of str, optional
+        Compare only these models (default: every model both results hold).
+    resamples : int
+        Bootstrap draws.
+    confidence : float
+        Coverage of the interval (0.95: the 2.5 and 97.5 percentiles).
+    seed : int
+        Seed of the draws (the same seed gives the same interval).
+
+    Returns
+    -------
+    dict
+        protocol → metric → ``models`` (pairs compared), ``a``, ``b`` (their means),
+        ``difference`` (mean of a − b), ``low``, ``high`` (the interval), ``a_better``,
+        ``b_better`` (models where a's error is lower, higher).
+    """
+    keep = None if ids is None else {str(i) for i in ids}
+    by_id = [{m["model_id"]: m for m in r["models"] if keep is None or m["model_id"] in keep} for r in (a, b)]
+    common = [mid for mid in by_id[0] if mid in by_id[1]]
+    rng = np.random.default_rng(seed)
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    out: dict = {}
+    for proto in PROTOCOLS:
+        pairs = [(by_id[0][mid][proto]["metrics"], by_id[1][mid][proto]["metrics"]) for mid in common
+                 if proto in by_id[0][mid] and proto in by_id[1][mid]]
+        if not pairs:
+            continue
+        out[proto] = {}
+        for metric in COMPARE_METRICS:
+            values = np.array([(x[metric], y[metric]) for x, y in pairs
+                               if x.get(metric) is not None and y.get(metric) is not None], dtype=np.float64)
+            if values.size == 0:
+                continue
+            diff = values[:, 0] - values[:, 1]
+            draws = diff[rng.integers(0, diff.size, size=(int(resamples), diff.size))].mean(axis=1)
+            low, high = np.percentile(draws, [tail, 100.0 - tail])
+            out[proto][metric] = {
+                "models": int(diff.size),
+                "a": float(values[:, 0].mean()),
+                "b": float(values[:, 1].mean()),
+                "difference": float(diff.mean()),
+                "low": float(low),
+                "high": float(high),
+                "a_better": int(np.count_nonzero(diff < 0)),
+                "b_better": int(np.count_nonzero(diff > 0)),
+            }
+    return out
+
+
+def comparison_table(comparison: dict, names: tuple[str, str] = ("A", "B"), confidence: float = 0.95) -> str:
+    """A Markdown table of :func:`compare_results`: one row per protocol and metric."""
+    a, b = names
+    lines = [f"| protocol | metric | {a} | {b} | {a} − {b} | {100 * confidence:g} % interval | "
+             f"{a} better / {b} better | models |",
+             "|---" * 8 + "|"]
+    for proto, metrics in comparison.items():
+        for metric, c in metrics.items():
+            lines.append(f"| {proto} | {COMPARE_HEADERS[metric]} | {c['a']:.4f} | {c['b']:.4f} | {c['difference']:+.4f} | "
+                         f"[{c['low']:+.4f}, {c['high']:+.4f}] | {c['a_better']} / {c['b_better']} | {c['models']} |")
+    return "\n".join(lines)
+
+
 def _json_default(v):
     if isinstance(v, np.ndarray):
         return v.tolist()
@@ -836,7 +928,32 @@ def _default_psb_dir() -> Path:
     return here.parent / "shared" / "data" / "psb"
 
 
+def _short_name(result: dict, path: str) -> str:
+    """A column name for a result in a comparison: its method and noise, else the file name."""
+    config = result.get("config", {})
+    if "method" not in config:
+        return Path(path).stem
+    noise = config.get("noise") or 0.0
+    return config["method"] + (f" {100 * noise:g} % noise" if noise else "")
+
+
 def cmd_evaluate(a) -> int:
+    if a.compare:
+        try:
+            results = [json.loads(Path(f).read_text()) for f in a.compare]
+            names = [_short_name(r, f) for r, f in zip(results, a.compare)]
+            if names[0] == names[1]:
+                names = [Path(f).stem for f in a.compare]
+            ids = a.models.split(",") if a.models else None
+            comparison = compare_results(results[0], results[1], ids, seed=a.seed)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"volseg evaluate: error: cannot compare {' and '.join(a.compare)}: {exc!r}", file=sys.stderr)
+            return 2
+        if not comparison:
+            print("volseg evaluate: error: the two results have no model and protocol in common", file=sys.stderr)
+            return 2
+        print(comparison_table(comparison, tuple(names)))
+        return 0
     if a.table:
         try:
             results = [json.loads(Path(f).read_text()) for f in a.table]
@@ -937,6 +1054,10 @@ def register(sub) -> None:
     p.add_argument("--table", nargs="+", default=None, metavar="RESULT.json",
                    help="print the table of earlier results (-o files) side by side instead of running")
     p.add_argument("--no-categories", action="store_true", help="with --table: no per-category table")
+    p.add_argument("--compare", nargs=2, default=None, metavar=("A.json", "B.json"),
+                   help="compare two earlier results model by model instead of running: the mean difference A − B "
+                        "of every metric with a 95 %% bootstrap interval over the models (--models: only those; "
+                        "--seed: the draws' seed)")
     add_conductivity_options(p.add_argument_group("operator (volumetric method)"))
     # the benchmark's segmentation (the hierarchy for every K); --algorithm paper for Algorithms 1 and 2
     add_segment_options(p, regions=False, defaults=BENCHMARK_SEGMENTATION)

@@ -525,3 +525,85 @@ def test_auto_k_adds_the_legs_of_a_table(tmp_path):
     assert without["regions"] == added["regions"] - sub["added"] and not without["sub_parts"]["enabled"]
     assert without["metrics"]["RI_error"] > added["metrics"]["RI_error"] + 0.05
     assert without["metrics"]["HD"] > added["metrics"]["HD"] + 0.02
+
+
+# ----------------------------------------------------------------------------- comparing two results
+
+
+def _result(scores: dict[str, dict[str, float | None]], method: str = "volumetric", noise: float = 0.0) -> dict:
+    """A run_benchmark-shaped result: model id → metric → value, the same for both protocols."""
+    from volseg.evaluate import COMPARE_METRICS
+
+    models = []
+    for mid, metrics in scores.items():
+        full = {m: metrics.get(m, 0.1) for m in COMPARE_METRICS}
+        models.append({"model_id": mid, "category": "X", "auto": {"metrics": full},
+                       "by-segmentation": {"metrics": dict(full)}})
+    return {"config": {"method": method, "noise": noise}, "models": models}
+
+
+def test_a_comparison_pairs_the_models_by_id():
+    """b is a's scores plus 0.01 on every model, listed in another order, one model more and one less:
+    paired by id the difference is −0.01 on every draw of the models (an interval of zero width); paired
+    by position, or drawn separately for a and b, the scores' own spread (0.1 … 0.5) would widen it."""
+    from volseg.evaluate import compare_results
+
+    rng = np.random.default_rng(3)
+    a_scores = {str(i): {"CD": float(v), "HD": float(v) / 2} for i, v in enumerate(rng.uniform(0.1, 0.5, 20))}
+    b_scores = {mid: {"CD": s["CD"] + 0.01, "HD": s["HD"] + 0.01} for mid, s in reversed(list(a_scores.items()))}
+    del b_scores["7"]
+    b_scores["99"] = {"CD": 0.9, "HD": 0.9}
+    cmp = compare_results(_result(a_scores), _result(b_scores))
+    for proto in ("auto", "by-segmentation"):
+        for metric in ("CD", "HD"):
+            c = cmp[proto][metric]
+            assert c["models"] == 19
+            assert c["difference"] == pytest.approx(-0.01, abs=1e-12)
+            assert c["low"] == pytest.approx(-0.01, abs=1e-12) and c["high"] == pytest.approx(-0.01, abs=1e-12)
+            assert (c["a_better"], c["b_better"]) == (19, 0)
+            assert c["a"] == pytest.approx(np.mean([s[metric] for mid, s in a_scores.items() if mid != "7"]))
+        assert cmp[proto]["RI_error"]["difference"] == 0.0 and cmp[proto]["RI_error"]["a_better"] == 0
+
+
+def test_a_comparisons_interval_is_the_bootstrap_of_the_mean_difference():
+    """38 models with differences of mean 0.02 and spread 0.05: the 95 % interval is about the normal
+    theory's mean ± 1.96 s/√n; an undefined CD leaves that model out of the CD row only; ``ids`` keeps
+    only the models named; the same seed gives the same interval."""
+    from volseg.evaluate import compare_results
+
+    rng = np.random.default_rng(11)
+    base = rng.uniform(0.1, 0.5, 38)
+    diff = rng.normal(0.02, 0.05, 38)
+    a = {str(i): {"HD": float(x + d), "CD": None if i < 2 else float(x + d)} for i, (x, d) in enumerate(zip(base, diff))}
+    b = {str(i): {"HD": float(x), "CD": float(x)} for i, x in enumerate(base)}
+    cmp = compare_results(_result(a), _result(b), resamples=20000)["auto"]
+    half = 1.96 * diff.std() / np.sqrt(diff.size)
+    hd = cmp["HD"]
+    assert hd["models"] == 38 and hd["difference"] == pytest.approx(diff.mean(), abs=1e-12)
+    assert hd["low"] == pytest.approx(diff.mean() - half, abs=0.1 * half)
+    assert hd["high"] == pytest.approx(diff.mean() + half, abs=0.1 * half)
+    assert cmp["CD"]["models"] == 36 and cmp["CD"]["difference"] == pytest.approx(diff[2:].mean(), abs=1e-12)
+    assert hd["a_better"] == int(np.count_nonzero(diff < 0)) and hd["b_better"] == int(np.count_nonzero(diff > 0))
+    few = compare_results(_result(a), _result(b), ids=["3", "4", "5"])["auto"]["HD"]
+    assert few["models"] == 3 and few["difference"] == pytest.approx(diff[3:6].mean(), abs=1e-12)
+    assert compare_results(_result(a), _result(b), seed=5) == compare_results(_result(a), _result(b), seed=5)
+
+
+def test_evaluate_compare_prints_the_paired_table(tmp_path, capsys):
+    """``volseg evaluate --compare A.json B.json`` reads two -o files and prints one row per protocol and
+    metric, named after the methods; two results with no model in common are an error (exit 2)."""
+    from volseg.cli import main
+
+    a = tmp_path / "a.json"
+    b = tmp_path / "b.json"
+    a.write_text(json.dumps(_result({"1": {"CD": 0.30}, "2": {"CD": 0.20}})))
+    b.write_text(json.dumps(_result({"2": {"CD": 0.25}, "1": {"CD": 0.40}}, method="surface")))
+    assert main(["evaluate", "--compare", str(a), str(b)]) == 0
+    printed = capsys.readouterr().out
+    assert "| volumetric | surface | volumetric − surface |" in printed
+    assert "| auto | CD | 0.2500 | 0.3250 | -0.0750 | [-0.1000, -0.0500] | 2 / 0 | 2 |" in printed
+    assert printed.count("| by-segmentation |") == 7
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps(_result({"3": {"CD": 0.1}})))
+    assert main(["evaluate", "--compare", str(a), str(c)]) == 2
+    assert "no model and protocol in common" in capsys.readouterr().err
