@@ -591,7 +591,8 @@ def test_a_comparisons_interval_is_the_bootstrap_of_the_mean_difference():
 
 def test_evaluate_compare_prints_the_paired_table(tmp_path, capsys):
     """``volseg evaluate --compare A.json B.json`` reads two -o files and prints one row per protocol and
-    metric, named after the methods; two results with no model in common are an error (exit 2)."""
+    metric, named after the methods; two results with no model in common, or a file that is no result,
+    are an error (exit 2)."""
     from volseg.cli import main
 
     a = tmp_path / "a.json"
@@ -607,3 +608,7 @@ def test_evaluate_compare_prints_the_paired_table(tmp_path, capsys):
     c.write_text(json.dumps(_result({"3": {"CD": 0.1}})))
     assert main(["evaluate", "--compare", str(a), str(c)]) == 2
     assert "no model and protocol in common" in capsys.readouterr().err
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"models": [{"model_id": "1"')  # a run cut short
+    assert main(["evaluate", "--compare", str(a), str(broken)]) == 2
+    assert "cannot compare" in capsys.readouterr().err
