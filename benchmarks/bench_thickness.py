@@ -6,7 +6,9 @@ For each cloud: density and eigen stage with the defaults (not timed), then the 
 the filled shape (:func:`volseg.thickness.local_thickness`, the default measure), the shape
 diameter of the solid Ω bounds (:func:`volseg.thickness.shape_diameter`; the solid and normals
 are computed before the clock starts) and ``compute_segmentation(regions='auto')`` with the
-default ``thickness_weight`` and with 0.  Fastest of ``--repeat`` runs.  The figures are in
+default ``thickness_weight`` and with 0, and ``regions=5`` by recursive splits from the automatic
+partition (``fixed_k='from-auto'``, the default) and from the hierarchy (``'hierarchy'``).  Fastest
+of ``--repeat`` runs.  The figures are in
 docs/benchmarks.md and docs/method.md §6.
 """
 
@@ -53,8 +55,9 @@ def main() -> None:
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     print("| cloud | points | nodes of Ω | grid nodes | local thickness s | rays | shape diameter s "
-          "| auto segmentation s | without thickness s | regions (with / without) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| auto segmentation s | without thickness s | regions (with / without) "
+          "| K = 5 from-auto s | K = 5 hierarchy s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in a.models:
         path = CLOUDS[name]
         if not path.exists():
@@ -67,7 +70,7 @@ def main() -> None:
         ctx = _StageContext(dens, eig)
         if ctx.solid is None:
             print(f"| {name} | {len(points)} | {ctx.omega_index.size} | {ctx.mask.size} | the shell encloses nothing "
-                  "| | | | | |")
+                  "| | | | | | | |")
             continue
         normals = ctx.normals
         t_lt, _ = _fastest(lambda: local_thickness(filled_shape(ctx.mask, ctx.solid)), a.repeat)
@@ -75,9 +78,12 @@ def main() -> None:
         t_on, on = _fastest(lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto")), a.repeat)
         t_off, off = _fastest(
             lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto", thickness_weight=0)), a.repeat)
+        five = {mode: _fastest(lambda: compute_segmentation(dens, eig, SegmentationParams(
+            regions=5, algorithm="recursive", fixed_k=mode)), a.repeat)[0] for mode in ("from-auto", "hierarchy")}
         print(f"| {name} | {len(points):,} | {ctx.omega_index.size:,} | {ctx.mask.size:,} | {t_lt:.2f} "
               f"| {7 * ctx.omega_index.size:,} | {t_sd:.2f} "
-              f"| {t_on:.2f} | {t_off:.2f} | {len(on.regions)} / {len(off.regions)} |")
+              f"| {t_on:.2f} | {t_off:.2f} | {len(on.regions)} / {len(off.regions)} "
+              f"| {five['from-auto']:.2f} | {five['hierarchy']:.2f} |")
 
 
 if __name__ == "__main__":

@@ -918,6 +918,7 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
         "thickness": stats.get("thickness", {"enabled": False, "applied": False}),
         "part_merge": stats.get("part_merge", {"enabled": False, "applied": False, "merged": 0}),
         "sub_parts": stats.get("sub_parts", {"enabled": False, "applied": False, "added": 0}),
+        "fixed_k": stats.get("fixed_k"),
         "omega_pieces": stats.get("omega_pieces"),
         "seconds": stats["seconds"],
     }

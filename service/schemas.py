@@ -196,13 +196,19 @@ class Segmentation(BaseModel):
                             "'skip' or the measure is the shape diameter), weight, smoothing, measure, "
                             "open_shell, enclosed, median_diameter (model units) (docs/method.md §6).")
     part_merge: dict = Field(description="Regions merged across boundaries that are no part boundary (regions "
-                             "'auto' only): enabled, applied (false with a reason when Ω encloses nothing and "
+                             "'auto', and a given K taken from its partition, fixed_k 'from-auto'): enabled, applied (false with a reason when Ω encloses nothing and "
                              "open_shell is 'skip'), merged (pairs), pairs (capacity, thickness_ratio, width of "
                              "each) (docs/method.md §7).")
     sub_parts: dict = Field(description="Parts bounded by a concave crease added from deeper in the hierarchy "
-                            "(regions 'auto' only): enabled, applied (false with a reason when Ω encloses nothing "
+                            "(regions 'auto', and a given K taken from its partition): enabled, applied (false with a reason when Ω encloses nothing "
                             "and open_shell is 'skip'), added (parts), deep_regions, parts (capacity, width, nodes "
                             "of each) (docs/method.md §7).")
+    fixed_k: dict | None = Field(
+        None, description="How a given K of recursive splits was reached (null for regions 'auto' and "
+        "Algorithms 1/2, and for results stored by an older version): mode ('from-auto': from the automatic "
+        "partition; 'hierarchy': the hierarchy's partition at K), auto_regions (the automatic count), merged "
+        "(its regions merged to reach a lower K), added (regions of the deeper partition made to reach a "
+        "higher K), fallback (why the hierarchy's partition was taken instead, or null) (docs/method.md §6).")
     omega_pieces: dict | None = Field(
         None, description="The connected pieces of Ω: pieces, pieces_as_regions (those of at least "
         "min_region_fraction of its nodes: recursive splits start from them, so no region spans two), "

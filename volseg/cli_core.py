@@ -137,6 +137,10 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
                    help="sub-parts: mean crease capacity of the boundary below which a concave crease bounds it")
     g.add_argument("--sub-part-width", type=float, default=s.sub_part_width,
                    help="sub-parts: most boundary length over √(area of the part)")
+    g.add_argument("--fixed-k", choices=["from-auto", "hierarchy"], default=s.fixed_k,
+                   help="a given K of recursive splits: from the automatic partition (merged down, or refined "
+                        "with the deeper regions of most concave boundary; K = the automatic count gives it) or "
+                        "the hierarchy's own partition at K")
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
                    help="recursive splits: weight of the thickness channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
@@ -193,7 +197,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               part_merge_thickness_ratio=a.part_merge_thickness_ratio,
                               part_merge_width=a.part_merge_width,
                               sub_parts=not a.no_sub_parts, sub_part_crease=a.sub_part_crease,
-                              sub_part_width=a.sub_part_width,
+                              sub_part_width=a.sub_part_width, fixed_k=a.fixed_k,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
                               thickness_measure=a.thickness_measure, open_shell=a.open_shell,
                               cleanup_scope=a.cleanup_scope,
@@ -363,6 +367,15 @@ def cmd_segment(a) -> int:
     if sp.get("applied") and sp.get("added"):
         n_a = sp["added"]
         coherent += f"; {n_a} part{'' if n_a == 1 else 's'} bounded by concave creases added"
+    fk = seg.stats.get("fixed_k") or {}
+    if fk.get("mode") == "from-auto" and fk.get("fallback") is None:
+        coherent += f"; K from the automatic partition of {fk['auto_regions']} region{'' if fk['auto_regions'] == 1 else 's'}"
+        if fk.get("merged"):
+            coherent += f" ({fk['merged']} merged)"
+        elif fk.get("added"):
+            coherent += f" ({fk['added']} deeper added)"
+    elif fk.get("fallback"):
+        coherent += f"; K from the hierarchy ({fk['fallback']})"
     op = seg.stats.get("omega_pieces") or {}
     if op.get("pieces_as_regions", 1) > 1:
         coherent += f"; Ω in {op['pieces_as_regions']} separate pieces (gaps in the sampling?)"

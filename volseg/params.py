@@ -385,6 +385,19 @@ class SegmentationParams(_Model):
         40, ge=2, le=256,
         description="Sub-parts: … or where it has this many regions.",
     )
+    fixed_k: Literal["from-auto", "hierarchy"] = Field(
+        "from-auto",
+        description="How recursive splits reach a given number of regions K.  'from-auto': from the "
+        "partition regions = 'auto' gives (its refinement, part merge and sub-parts included) — fewer "
+        "regions by merging the adjacent pair whose merge raises the energy least, more by making regions "
+        "of the deeper partition (sub_part_split_threshold, at least K regions) inside its regions, the "
+        "one with the most concave boundary (lowest mean crease capacity) first; K equal to the automatic "
+        "count gives the automatic result, and every K is a coarsening or a refinement of it.  Where there "
+        "are no creases to rank by (the shell encloses nothing and open_shell = 'skip') or the deeper "
+        "partition has fewer than K regions, more regions come from the hierarchy instead.  "
+        "'hierarchy': the greedy hierarchy's own partition at K, brought to K by the same merges.  See "
+        "docs/method.md §6.",
+    )
     mu: float = Field(
         10.0,
         gt=0,
@@ -512,7 +525,7 @@ def stage_key(*parts: str) -> str:
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
 #: eigen 3: the zero modes of a shape in pieces in a fixed basis (volseg.eigen.canonical_null_space).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "5"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "6"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

@@ -1612,6 +1612,83 @@ def add_salient_parts(
     return renumbered, {"added": len(added), "parts": added}
 
 
+def add_regions_to_k(
+    labels: np.ndarray,
+    deep_labels: np.ndarray,
+    graph: tuple[np.ndarray, np.ndarray],
+    capacities: np.ndarray,
+    k: int,
+) -> tuple[np.ndarray, dict]:
+    """Refine a partition towards ``k`` regions with the regions of a deeper one, most concave boundary first.
+
+    The counterpart of :func:`add_salient_parts` for a given K: every region of
+    ``deep_labels`` is taken to lie in the region of ``labels`` that holds most of its
+    nodes, and within each region every deeper region but the largest is a candidate (its
+    nodes inside that region), ranked by the mean of ``capacities`` over the edges between
+    it and the rest of the region — the most concave boundary first, as people cut along
+    concave creases (the minima rule), ties by region and deeper region id.  Candidates
+    become regions of their own in that order until ``k`` regions are there (or none is
+    left).  Every result is a refinement of ``labels``.
+
+    Parameters
+    ----------
+    labels : (n,) int array
+        Region of each node of Ω (C order): the partition to refine.
+    deep_labels : (n,) int array
+        A deeper partition of Ω (the hierarchy split further, refined), C order.
+    graph : (rows, cols)
+        :func:`grid_graph` of Ω.
+    capacities : (len(rows),) float
+        Crease capacity of each edge (:func:`~volseg.creases.crease_capacities`).
+    k : int
+        Regions wanted.
+
+    Returns
+    -------
+    labels : (n,) int32
+        Renumbered as :func:`_renumber` does (largest region first); fewer than ``k``
+        regions when the candidates ran out.
+    info : dict
+        ``added`` (regions made) and ``candidates`` (how many there were).
+    """
+    lab = np.asarray(labels, dtype=np.int64)
+    deep = np.asarray(deep_labels, dtype=np.int64)
+    rows, cols = graph
+    caps = np.asarray(capacities, dtype=np.float64)
+    n_regions, k_deep = int(lab.max(initial=0)) + 1, int(deep.max(initial=0)) + 1
+    overlap = np.zeros((k_deep, n_regions), dtype=np.int64)
+    np.add.at(overlap, (deep, lab), 1)
+    owner = overlap.argmax(axis=1)
+    deep_size = overlap.sum(axis=1)
+    candidates = []
+    for region in range(n_regions):
+        inside = np.flatnonzero((owner == region) & (deep_size > 0))
+        if inside.size < 2:
+            continue
+        largest = inside[np.argmax(deep_size[inside])]
+        in_region = lab == region
+        for d in inside:
+            if d == largest:
+                continue
+            part = in_region & (deep == d)
+            rest = in_region & ~part
+            cut = (part[rows] & rest[cols]) | (rest[rows] & part[cols])
+            if np.any(cut):  # a candidate apart from the rest of its region would not cut it
+                candidates.append((float(caps[cut].mean()), region, int(d)))
+    out, present, added = lab.copy(), int(np.unique(lab).size), 0
+    for _, region, d in sorted(candidates):
+        if present >= k:
+            break
+        part = (out == region) & (deep == d)
+        if not part.any() or np.array_equal(part, out == region):
+            continue  # taken by an earlier candidate, or it would empty its region
+        out[part] = n_regions + added
+        added += 1
+        present += 1
+    renumbered, _ = _renumber(out)
+    return renumbered, {"added": added, "candidates": len(candidates)}
+
+
 # --------------------------------------------------------------------------- pipeline stage
 
 
@@ -1629,12 +1706,16 @@ def auto_modes(regions: int | str, k: int, params: SegmentationParams) -> list[i
     """The modes ``modes='auto'`` picks (1-based over the non-constant eigenfunctions).
 
     Rule: Algorithm 1 (2 regions) uses mode 1 and Algorithm 2 (4 regions) modes 1 and
-    2, as in the paper; recursive splits use the first ``max(K − 1, 2)`` modes (K − 1
-    eigenvectors separate K clusters in spectral clustering), with ``regions='auto'``
-    the first ``max_regions − 1``, at most the ``k − 1`` the eigen stage computed.
+    2, as in the paper; recursive splits with ``regions='auto'`` use the first
+    ``max_regions − 1`` modes, at most the ``k − 1`` the eigen stage computed, and so does
+    every given K with ``fixed_k='from-auto'`` (the default: K comes from the automatic
+    partition); with ``fixed_k='hierarchy'`` a given K uses the first ``max(K − 1, 2)``
+    (K − 1 eigenvectors separate K clusters in spectral clustering).
     """
     if params.algorithm == "paper" and regions in (2, 4):
         return [1] if regions == 2 else [1, 2]
+    if params.fixed_k == "from-auto":  # a given K comes from the automatic partition: its modes
+        regions = "auto"
     want = params.max_regions - 1 if regions == "auto" else max(int(regions) - 1, 2)
     return list(range(1, max(min(want, k - 1), 1) + 1))
 
@@ -1897,6 +1978,16 @@ def _omega_pieces(pieces: tuple[np.ndarray, int], n: int, min_nodes: int) -> dic
     return info
 
 
+def _revise(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray, deep_codes: np.ndarray | None):
+    """Node codes (C order) → the labels that go to the points: renumbered, refined onto the creases, and
+    with ``regions='auto'`` part-merged and with the sub-parts added; the three stats entries."""
+    sorted_labels, _ = _renumber(codes)
+    sorted_labels, refine = _refine(ctx, params, sorted_labels)
+    sorted_labels, part_merge = _merge_parts(ctx, params, sorted_labels)
+    sorted_labels, sub_parts = _add_sub_parts(ctx, params, sorted_labels, deep_codes)
+    return sorted_labels, refine, part_merge, sub_parts
+
+
 def _finish(
     ctx: _StageContext,
     params: SegmentationParams,
@@ -1907,15 +1998,19 @@ def _finish(
     solve: dict,
     seconds: dict,
     deep_codes: np.ndarray | None = None,
+    revised: tuple | None = None,
 ):
-    """Node codes (C order) → SegmentationResult: renumbering, points, coherent parts, stats."""
+    """Node codes (C order) → SegmentationResult: renumbering, points, coherent parts, stats.
+
+    ``revised`` is :func:`_revise`'s result when the caller has it already (a given K taken
+    from the automatic partition, ``fixed_k='from-auto'``); ``codes`` is then not used.
+    """
     from .pipeline import SegmentationResult
 
     t0 = time.perf_counter()
-    sorted_labels, _ = _renumber(codes)
-    sorted_labels, refine = _refine(ctx, params, sorted_labels)
-    sorted_labels, part_merge = _merge_parts(ctx, params, sorted_labels)
-    sorted_labels, sub_parts = _add_sub_parts(ctx, params, sorted_labels, deep_codes)
+    if revised is None:
+        revised = _revise(ctx, params, codes, deep_codes)
+    sorted_labels, refine, part_merge, sub_parts = revised
     node_labels = np.empty_like(sorted_labels)
     node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
     distinct = node_labels[ctx.nearest].astype(np.int64)
@@ -2016,6 +2111,35 @@ def _deep_state(splitter: _RecursiveSplitter, states: list, gains: list, counts:
     return states[len(states) - 1 if found is None else found]
 
 
+def _fixed_k_from_auto(ctx: _StageContext, splitter: _RecursiveSplitter, automatic: tuple,
+                       deeper: np.ndarray | None, capacities: np.ndarray | None, k: int):
+    """K regions from the automatic partition (``fixed_k='from-auto'``): :func:`_revise`'s tuple and the stats.
+
+    ``automatic`` is the automatic partition as :func:`_revise` returned it.  Fewer regions:
+    :meth:`_RecursiveSplitter.merge_to` of it (adjacent pairs, least energy increase first);
+    more: :func:`add_regions_to_k` with the refined ``deeper`` partition.  The tuple is None
+    (the caller takes the hierarchy's partition at K) where more regions are wanted and there
+    are no creases to rank by or the deeper partition cannot give K.
+    """
+    labels = automatic[0]
+    k_auto = int(labels.max()) + 1
+    info = {"mode": "from-auto", "auto_regions": k_auto, "merged": 0, "added": 0, "fallback": None}
+    if k < k_auto:
+        merged, info["merged"] = splitter.merge_to(labels, k)
+        return (_renumber(merged)[0], *automatic[1:]), info
+    if k == k_auto:
+        return automatic, info
+    if capacities is None or deeper is None:
+        info["fallback"] = "no creases to rank the deeper regions by (the shell encloses nothing)"
+        return None, info
+    refined, added = add_regions_to_k(labels, deeper, ctx.node_graph, capacities, k)
+    if int(refined.max()) + 1 < k:
+        info["fallback"] = f"the deeper partition gives {int(refined.max()) + 1} regions, not {k}"
+        return None, info
+    info["added"] = added["added"]
+    return (refined, *automatic[1:]), info
+
+
 def segment_eigenfunctions_many(
     dens,
     eig,
@@ -2079,32 +2203,56 @@ def segment_eigenfunctions_many(
                                       ctx.node_graph, ctx.pieces)
         fixed = [int(requests[i].regions) for i in members if requests[i].regions != "auto"]
         auto = any(requests[i].regions == "auto" for i in members)
+        from_auto = bool(fixed) and p0.fixed_k == "from-auto"  # a given K from the automatic partition
         states, gains, auto_state = splitter.run(
             max(fixed, default=1),
-            auto,
+            auto or from_auto,
             p0.max_regions,
             p0.split_threshold,
             progress=part(len(paper) + gi),
         )
         counts = [int(np.unique(s).size) for s in states]
+        capacities = ctx.crease_capacities(p0.refine_convex_weight, p0.open_shell)
         deep_codes = None
-        if auto and p0.sub_parts and ctx.crease_capacities(p0.refine_convex_weight, p0.open_shell) is not None:
+        if (auto or from_auto) and p0.sub_parts and capacities is not None:
             deep_codes = _deep_state(splitter, states, gains, counts, p0)
+        automatic = None  # regions='auto' as _finish takes it (revised), the merges that made it, its state
+        if auto or from_auto:
+            s_auto = int(auto_state)
+            auto_codes, auto_merges = splitter.merge_to(states[s_auto], min(counts[s_auto], p0.max_regions))
+            automatic = (_revise(ctx, p0.model_copy(update={"regions": "auto"}), auto_codes, deep_codes),
+                         auto_merges, s_auto)
+        deeper = None  # the deeper partition (refined) that regions above the automatic count come from
+        if from_auto and capacities is not None and max(fixed) > int(automatic[0][0].max()) + 1:
+            wide = p0.model_copy(update={"sub_part_max_regions": max(p0.sub_part_max_regions, max(fixed))})
+            deep_k = _deep_state(splitter, states, gains, counts, wide)
+            if np.unique(deep_k).size < max(fixed):  # the gain rule stopped it short of K: split on to K
+                more, more_gains, _ = splitter.run(max(fixed), False, p0.max_regions, p0.split_threshold)
+                states += more[1:]
+                gains += more_gains
+                counts += [int(np.unique(x).size) for x in more[1:]]
+                deep_k = states[-1]
+            deeper, _ = _refine(ctx, p0, _renumber(deep_k)[0])
         t1 = time.perf_counter()
         energy = splitter.total_sse - np.concatenate([[0.0], np.cumsum(gains)])
         for i in members:
             t2 = time.perf_counter()
             p = requests[i]
+            codes, revised, fixed_k = None, None, None
             if p.regions == "auto":
-                s = int(auto_state)
-                target = min(counts[s], p.max_regions)
+                revised, merges, s = automatic
                 reason = "auto"
-            else:
+            elif from_auto:
+                revised, fixed_k = _fixed_k_from_auto(ctx, splitter, automatic[0], deeper, capacities,
+                                                      int(p.regions))
+                merges, s = fixed_k["merged"], automatic[2]
+                reason = "regions"
+            if revised is None:  # the hierarchy's own partition at K
                 target = int(p.regions)
                 reachable = [j for j, c in enumerate(counts) if c >= target]
                 s = reachable[0] if reachable else len(states) - 1
                 reason = "regions" if reachable else "no_split"
-            codes, merges = splitter.merge_to(states[s], target)
+                codes, merges = splitter.merge_to(states[s], target)
             solve = {
                 "algorithm": "recursive",
                 "energies": energy[: s + 1],
@@ -2117,9 +2265,10 @@ def segment_eigenfunctions_many(
                 "mode_weights": [float(w) for w in weights],
                 "thickness": thickness,
             }
+            if p.regions != "auto":
+                solve["fixed_k"] = fixed_k or {"mode": p.fixed_k}
             seconds = {"seconds_solve": (t1 - t0) / len(members), "seconds_merge": time.perf_counter() - t2}
-            results[i] = _finish(ctx, p, codes, feats, rms, list(modes), solve, seconds,
-                                 deep_codes if p.regions == "auto" else None)
+            results[i] = _finish(ctx, p, codes, feats, rms, list(modes), solve, seconds, revised=revised)
     report(1.0, "segmentation done")
     return results
 

@@ -94,6 +94,32 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     assert seg["sub_parts"] == {"enabled": False, "applied": False, "added": 0}
     # the dumbbell is one object, sampled without gaps: Ω is one piece
     assert seg["omega_pieces"] == {"pieces": 1, "pieces_as_regions": 1, "largest_fraction": 1.0}
+    assert seg["fixed_k"] is None  # Algorithm 1: no recursive splits to reach K by
+
+
+def test_a_given_k_is_the_automatic_partition_merged_or_as_it_is(client, dumbbell_cloud, first_job):
+    """Recursive splits for a given K start from the automatic partition (fixed_k 'from-auto'): asking for
+    the count the automatic job found gives its labels, one region fewer merges two of its regions."""
+    def run(segmentation):
+        spec = dict(live.SMALL_SPEC, segmentation=segmentation)
+        r = client.post("/v1/jobs", json={"cloud_id": dumbbell_cloud["id"], "spec": spec})
+        assert r.status_code == 202, r.text
+        job, _ = live.wait_job(client, r.json()["id"])
+        assert job["status"] == "succeeded", job
+        seg = client.get(f"/v1/jobs/{job['id']}/segmentation").json()
+        return np.array(client.get(f"/v1/jobs/{job['id']}/labels").json()["labels"]), seg
+
+    auto, auto_seg = run({"regions": "auto"})
+    k = int(np.unique(auto).size)
+    assert k >= 3 and auto_seg["fixed_k"] is None and auto_seg["stop_reason"] == "auto"
+    same, same_seg = run({"regions": k, "algorithm": "recursive"})
+    assert np.array_equal(same, auto) and same_seg["stop_reason"] == "regions"
+    assert same_seg["fixed_k"] == {"mode": "from-auto", "auto_regions": k, "merged": 0, "added": 0, "fallback": None}
+    fewer, fewer_seg = run({"regions": k - 1, "algorithm": "recursive"})
+    assert np.unique(fewer).size == k - 1 and fewer_seg["fixed_k"]["merged"] == 1
+    assert all(np.unique(fewer[auto == r]).size == 1 for r in range(k))  # every automatic region kept whole
+    _, old_seg = run({"regions": k, "algorithm": "recursive", "fixed_k": "hierarchy"})
+    assert old_seg["fixed_k"] == {"mode": "hierarchy"}
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

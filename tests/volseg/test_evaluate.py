@@ -612,3 +612,48 @@ def test_evaluate_compare_prints_the_paired_table(tmp_path, capsys):
     broken.write_text('{"models": [{"model_id": "1"')  # a run cut short
     assert main(["evaluate", "--compare", str(a), str(broken)]) == 2
     assert "cannot compare" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- a given K from the automatic partition
+
+
+def test_a_given_k_comes_from_the_automatic_partition(tmp_path):
+    """PSB Bird 257 (humans draw 5, 6 and 8 segments; the automatic K is 6): K = 6 is the automatic
+    result itself, K = 5 a coarsening of it (one merge), K = 8 a refinement (two deeper regions
+    added); the hierarchy's own partition at 6 is another one.  Against the hierarchy's partitions
+    the by-segmentation 1−RI and HD of the model fall by more than 0.05 (measured 0.153 and 0.102)."""
+    from volseg.evaluate import (BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, _stages, load_models,
+                                 score_point_labels)
+    from volseg.metrics import MeshMetricsContext
+
+    model = load_models(shared_path("psb"), ["257"])[0]
+    config = BenchmarkConfig()
+    dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(tmp_path / "cache"))
+    auto, five, six, eight = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, ["auto", 5, 6, 8])
+    k_auto = int(np.unique(auto.node_labels).size)
+    assert k_auto == 6
+    a = np.asarray(auto.node_labels)
+
+    def regions_of(coarse, fine):  # how many regions of `coarse` each region of `fine` meets
+        return [np.unique(coarse[fine == r]).size for r in np.unique(fine)]
+
+    assert np.array_equal(six.node_labels, auto.node_labels) and np.array_equal(six.labels, auto.labels)
+    assert np.unique(five.node_labels).size == 5 and set(regions_of(np.asarray(five.node_labels), a)) == {1}
+    assert np.unique(eight.node_labels).size == 8 and set(regions_of(a, np.asarray(eight.node_labels))) == {1}
+    assert five.stats["fixed_k"] == {"mode": "from-auto", "auto_regions": 6, "merged": 1, "added": 0, "fallback": None}
+    assert eight.stats["fixed_k"]["added"] == 2 and eight.stop_reason == "regions"
+    old = BENCHMARK_SEGMENTATION.model_copy(update={"fixed_k": "hierarchy"})
+    hierarchy = dict(zip((5, 6, 8), segment_eigenfunctions_many(dens, eig, old, [5, 6, 8])))
+    assert not np.array_equal(hierarchy[6].node_labels, auto.node_labels)
+    assert hierarchy[6].stats["fixed_k"] == {"mode": "hierarchy"}
+    context = MeshMetricsContext(model.mesh)
+    scores = {"from-auto": [], "hierarchy": []}
+    ours = {5: five, 6: six, 8: eight}
+    for human in model.human:
+        k = int(np.unique(human).size)
+        ref = [context.prepare(human)]
+        scores["from-auto"].append(score_point_labels(context, model.mesh, ours[k].labels, ref))
+        scores["hierarchy"].append(score_point_labels(context, model.mesh, hierarchy[k].labels, ref))
+    mean = {name: {m: np.mean([s[m] for s in rows]) for m in ("RI_error", "HD")} for name, rows in scores.items()}
+    assert mean["from-auto"]["RI_error"] < mean["hierarchy"]["RI_error"] - 0.05
+    assert mean["from-auto"]["HD"] < mean["hierarchy"]["HD"] - 0.05

@@ -817,6 +817,36 @@ def test_a_deeper_region_is_split_off_only_inside_the_region_holding_most_of_it(
     assert info["added"] == 0 and labels.max() == 1
 
 
+def test_a_given_k_above_the_automatic_count_adds_the_most_concave_deeper_regions_first():
+    """add_regions_to_k on the plate: the deeper partition has the plate's halves (0, 1) and the leg (2),
+    the automatic one a single region.  The leg's boundary is concave (capacity 0.2), the halves'
+    boundary plain (about 0.91 with the leg's edges): K = 2 makes the leg a region, K = 3 also the other
+    half, K = 4 cannot be reached; every result refines the automatic partition."""
+    mask, x, auto, deep = _plate_with_leg()
+    graph = S.grid_graph(mask)
+    rows, cols = graph
+    capacities = np.where((deep[rows] == 2) != (deep[cols] == 2), 0.2, 1.0)
+    leg = deep == 2
+    two, info = S.add_regions_to_k(auto, deep, graph, capacities, 2)
+    assert info == {"added": 1, "candidates": 2} and two.max() == 1
+    assert np.unique(two[leg]).size == 1 and np.all(two[~leg] != two[leg][0])
+    # the capacities swapped (the leg's boundary plain, the halves' concave): the second half goes first
+    # (the halves tie on size, so the first is the region's largest and stays)
+    plain_leg = np.where((deep[rows] == 2) != (deep[cols] == 2), 1.0, 0.2)
+    other, _ = S.add_regions_to_k(auto, deep, graph, plain_leg, 2)
+    second = (x >= 15) & (x < 30)
+    assert np.unique(other[second]).size == 1 and np.all(other[~second] != other[second][0])
+    three, info = S.add_regions_to_k(auto, deep, graph, capacities, 3)
+    assert info["added"] == 2 and three.max() == 2
+    assert all(np.unique(three[deep == d]).size == 1 for d in range(3))
+    four, info = S.add_regions_to_k(auto, deep, graph, capacities, 4)
+    assert info["added"] == 2 and four.max() == 2  # the largest deeper region of a region stays in it
+    # a refinement of a two-region automatic partition: nothing crosses its boundary
+    halves = (x >= 15).astype(np.int64)
+    refined, info = S.add_regions_to_k(halves, deep, graph, capacities, 3)
+    assert refined.max() == 2 and all(np.unique(halves[refined == r]).size == 1 for r in range(3))
+
+
 def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_values(dumbbell_pipeline):
     """open_shell only matters where Ω encloses nothing; on the dumbbell's closed shell both values
     give the one channel, computed once."""
