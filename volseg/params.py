@@ -214,16 +214,18 @@ class SegmentationParams(_Model):
         "split_threshold, at most max_regions).  2 runs Algorithm 1 and 4 Algorithm 2 of the paper (unless "
         "algorithm = 'recursive'); any other number, and 'auto', recursive two-region splits: the region "
         "whose best split lowers the Mumford–Shah energy most is split next, every region is one connected "
-        "part of Ω (a split that leaves a region in several pieces makes each piece a region), and the "
-        "count is brought to K by merging the adjacent pair whose merge costs least (see docs/method.md).",
+        "part of Ω (a split that leaves a region in several pieces makes each piece a region); a given K "
+        "is the automatic partition merged down or refined (fixed_k 'from-auto', the default) or the "
+        "hierarchy's partition brought to K by merging the adjacent pair whose merge costs least (fixed_k "
+        "'hierarchy'; see docs/method.md).",
     )
     modes: Literal["auto"] | Annotated[Modes, Field(min_length=1, max_length=16)] | None = Field(
         "auto",
         description="Eigenfunctions that make F, 1-based, counting only non-constant ones (mode 1 is "
         "the first non-constant eigenfunction), or 'auto' (null means the same): the paper's [1] for "
-        "Algorithm 1 and [1, 2] for Algorithm 2; for recursive splits the first max(K − 1, 2) modes (with "
-        "'auto' regions, the first max_regions − 1), at most all that the eigen stage computed, each "
-        "weighted by √(λ1/λj) (see mode_weighting).",
+        "Algorithm 1 and [1, 2] for Algorithm 2; for recursive splits the first max_regions − 1 (with "
+        "fixed_k 'hierarchy' and a given K, the first max(K − 1, 2)), at most all that the eigen stage "
+        "computed, each weighted by √(λ1/λj) (see mode_weighting).",
     )
     weights: list[Annotated[float, Field(gt=0, le=1000)]] | None = Field(
         None, description="λ_l per region (default all 1); only for Algorithms 1 and 2 (2 or 4 regions)."
