@@ -335,7 +335,8 @@ class SegmentationParams(_Model):
     )
     part_merge: bool = Field(
         True,
-        description="With regions = 'auto', after the refinement: merge two adjacent regions when their "
+        description="With regions = 'auto' (and so for a given K taken from it, fixed_k 'from-auto'), after "
+        "the refinement: merge two adjacent regions when their "
         "boundary is no part boundary — it lies on no concave crease (mean crease capacity above "
         "part_merge_crease), the two are alike in thickness (ratio of their median local thicknesses below "
         "part_merge_thickness_ratio) and it is wide (length ≥ part_merge_width × √(area of the larger "
@@ -360,7 +361,8 @@ class SegmentationParams(_Model):
     )
     sub_parts: bool = Field(
         True,
-        description="With regions = 'auto', after the part merge: split the hierarchy further (to "
+        description="With regions = 'auto' (and so for a given K taken from it), after the part merge: split "
+        "the hierarchy further (to "
         "sub_part_split_threshold / sub_part_max_regions), and within each region make every deeper "
         "region but the largest a region of its own when a concave crease bounds it (mean crease capacity "
         "of its boundary below sub_part_crease) and it stands out (boundary shorter than sub_part_width × "
