@@ -657,3 +657,35 @@ def test_a_given_k_comes_from_the_automatic_partition(tmp_path):
     mean = {name: {m: np.mean([s[m] for s in rows]) for m in ("RI_error", "HD")} for name, rows in scores.items()}
     assert mean["from-auto"]["RI_error"] < mean["hierarchy"]["RI_error"] - 0.05
     assert mean["from-auto"]["HD"] < mean["hierarchy"]["HD"] - 0.05
+
+
+def test_a_given_k_above_the_automatic_count_without_creases_comes_from_the_hierarchy(tmp_path, capsys):
+    """A hemisphere's shell encloses nothing (open_shell 'skip'): there are no creases to rank deeper
+    regions by, so one region more than the automatic count is the hierarchy's partition at K (on the
+    automatic modes), with the reason in stats.fixed_k and in the summary line of ``volseg segment``; one fewer is still the
+    automatic partition merged."""
+    from volseg.cli import main
+
+    sphere = shapes.sphere(2500, seed=3)
+    points = sphere[sphere[:, 2] > 0.1]
+    dens = compute_density(points)
+    eig = compute_eigen(dens, EigenParams(k=8))
+    base = SegmentationParams(algorithm="recursive")
+    auto = compute_segmentation(dens, eig, base.model_copy(update={"regions": "auto"}))
+    k = auto.stats["regions_found"]
+    assert k >= 3 and auto.stats["refine"]["applied"] is False
+    more = compute_segmentation(dens, eig, base.model_copy(update={"regions": k + 1}))
+    # the hierarchy's partition at K on the automatic modes, which every K of 'from-auto' uses
+    old = compute_segmentation(dens, eig, base.model_copy(update={"regions": k + 1, "fixed_k": "hierarchy",
+                                                                  "modes": list(auto.modes)}))
+    assert more.stats["regions_found"] == k + 1 and "no creases" in more.stats["fixed_k"]["fallback"]
+    assert np.array_equal(more.labels, old.labels)
+    fewer = compute_segmentation(dens, eig, base.model_copy(update={"regions": k - 1}))
+    assert fewer.stats["fixed_k"]["merged"] == 1 and fewer.stats["fixed_k"]["fallback"] is None
+    a = np.asarray(auto.node_labels)
+    assert all(np.unique(np.asarray(fewer.node_labels)[a == r]).size == 1 for r in range(k))
+    cloud = tmp_path / "hemisphere.xyz"
+    np.savetxt(cloud, points)
+    assert main(["segment", str(cloud), "-o", str(tmp_path / "out.ply"), "--regions", str(k + 1),
+                 "--algorithm", "recursive", "--k", "8"]) == 0
+    assert "K from the hierarchy (no creases" in capsys.readouterr().out
