@@ -1525,6 +1525,37 @@ def merge_non_part_boundaries(
     return renumbered, {"merged": len(merged), "pairs": merged}
 
 
+def _deeper_regions_inside(lab: np.ndarray, deep: np.ndarray, graph: tuple[np.ndarray, np.ndarray]):
+    """Each region of ``deep`` but the largest inside the region of ``lab`` that holds most of it.
+
+    Yields ``(region, d, part, cut)``: the region of ``lab``, the deeper region's id, its nodes
+    inside that region (bool over the nodes) and the edges of ``graph`` between them and the
+    rest of the region (bool over the edges), in increasing region and deeper id; deeper regions
+    that touch nothing else of their region are left out.  :func:`add_salient_parts` and
+    :func:`add_regions_to_k` choose among these.
+    """
+    rows, cols = graph
+    k, k_deep = int(lab.max(initial=0)) + 1, int(deep.max(initial=0)) + 1
+    overlap = np.zeros((k_deep, k), dtype=np.int64)
+    np.add.at(overlap, (deep, lab), 1)
+    owner = overlap.argmax(axis=1)
+    deep_size = overlap.sum(axis=1)
+    for region in range(k):
+        inside = np.flatnonzero((owner == region) & (deep_size > 0))
+        if inside.size < 2:
+            continue
+        largest = inside[np.argmax(deep_size[inside])]
+        in_region = lab == region
+        for d in inside:
+            if d == largest:
+                continue
+            part = in_region & (deep == d)
+            rest = in_region & ~part
+            cut = (part[rows] & rest[cols]) | (rest[rows] & part[cols])
+            if np.any(cut):  # touches nothing else of its region (no rest, or apart from it)
+                yield region, int(d), part, cut
+
+
 def add_salient_parts(
     labels: np.ndarray,
     deep_labels: np.ndarray,
@@ -1579,35 +1610,15 @@ def add_salient_parts(
     """
     lab = np.asarray(labels, dtype=np.int64)
     deep = np.asarray(deep_labels, dtype=np.int64)
-    rows, cols = graph
     caps = np.asarray(capacities, dtype=np.float64)
-    k, k_deep = int(lab.max(initial=0)) + 1, int(deep.max(initial=0)) + 1
-    overlap = np.zeros((k_deep, k), dtype=np.int64)
-    np.add.at(overlap, (deep, lab), 1)
-    owner = overlap.argmax(axis=1)
-    deep_size = overlap.sum(axis=1)
-    out, next_label, added = lab.copy(), k, []
-    for region in range(k):
-        inside = np.flatnonzero((owner == region) & (deep_size > 0))
-        if inside.size < 2:
-            continue
-        largest = inside[np.argmax(deep_size[inside])]
-        in_region = lab == region
-        for d in inside:
-            if d == largest:
-                continue
-            part = in_region & (deep == d)
-            rest = in_region & ~part
-            cut = (part[rows] & rest[cols]) | (rest[rows] & part[cols])
-            n_cut = int(np.count_nonzero(cut))
-            if n_cut == 0:  # touches nothing else of its region (no rest, or apart from it)
-                continue
-            capacity = float(caps[cut].mean())
-            width = n_cut / np.sqrt(np.count_nonzero(part) * max(shell, 1e-12))
-            if capacity < max_capacity and width < max_width:
-                out[part] = next_label
-                next_label += 1
-                added.append({"capacity": capacity, "width": float(width), "nodes": int(np.count_nonzero(part))})
+    out, next_label, added = lab.copy(), int(lab.max(initial=0)) + 1, []
+    for _, _, part, cut in _deeper_regions_inside(lab, deep, graph):
+        capacity = float(caps[cut].mean())
+        width = np.count_nonzero(cut) / np.sqrt(np.count_nonzero(part) * max(shell, 1e-12))
+        if capacity < max_capacity and width < max_width:
+            out[part] = next_label
+            next_label += 1
+            added.append({"capacity": capacity, "width": float(width), "nodes": int(np.count_nonzero(part))})
     renumbered, _ = _renumber(out)
     return renumbered, {"added": len(added), "parts": added}
 
@@ -1653,30 +1664,12 @@ def add_regions_to_k(
     """
     lab = np.asarray(labels, dtype=np.int64)
     deep = np.asarray(deep_labels, dtype=np.int64)
-    rows, cols = graph
     caps = np.asarray(capacities, dtype=np.float64)
-    n_regions, k_deep = int(lab.max(initial=0)) + 1, int(deep.max(initial=0)) + 1
-    overlap = np.zeros((k_deep, n_regions), dtype=np.int64)
-    np.add.at(overlap, (deep, lab), 1)
-    owner = overlap.argmax(axis=1)
-    deep_size = overlap.sum(axis=1)
-    candidates = []
-    for region in range(n_regions):
-        inside = np.flatnonzero((owner == region) & (deep_size > 0))
-        if inside.size < 2:
-            continue
-        largest = inside[np.argmax(deep_size[inside])]
-        in_region = lab == region
-        for d in inside:
-            if d == largest:
-                continue
-            part = in_region & (deep == d)
-            rest = in_region & ~part
-            cut = (part[rows] & rest[cols]) | (rest[rows] & part[cols])
-            if np.any(cut):  # a candidate apart from the rest of its region would not cut it
-                candidates.append((float(caps[cut].mean()), region, int(d)))
+    n_regions = int(lab.max(initial=0)) + 1
+    candidates = sorted((float(caps[cut].mean()), region, d)
+                        for region, d, _, cut in _deeper_regions_inside(lab, deep, graph))
     out, present, added = lab.copy(), int(np.unique(lab).size), 0
-    for _, region, d in sorted(candidates):
+    for _, region, d in candidates:
         if present >= k:
             break
         part = (out == region) & (deep == d)
@@ -1924,12 +1917,12 @@ def _merge_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.nd
 
 
 def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray,
-                   deep_codes: np.ndarray | None):
+                   deep: np.ndarray | None):
     """:func:`add_salient_parts` for ``regions='auto'`` (after the part merge); labels, stats entry.
 
-    ``deep_codes`` is the hierarchy's partition at ``sub_part_split_threshold`` /
-    ``sub_part_max_regions`` (None: not computed, nothing to add); it is refined onto the
-    creases like the automatic partition before its regions are compared.
+    ``deep`` is the hierarchy's partition at ``sub_part_split_threshold`` /
+    ``sub_part_max_regions``, refined onto the creases like the automatic partition
+    (:func:`_refined`; None: not computed, nothing to add).
     """
     info = {"enabled": bool(params.sub_parts) and params.regions == "auto", "applied": False, "added": 0}
     if not info["enabled"]:
@@ -1939,10 +1932,8 @@ def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.
     if capacities is None:
         info["reason"] = _NOTHING_ENCLOSED
         return labels, info
-    if deep_codes is None:  # the caller split no further (it does whenever there are capacities)
+    if deep is None:  # the caller split no further (it does whenever there are capacities)
         return labels, info
-    deep, _ = _renumber(deep_codes)
-    deep, _ = _refine(ctx, params, deep)
     info["deep_regions"] = int(deep.max()) + 1
     added, stats = add_salient_parts(labels, deep, ctx.node_graph, capacities, ctx.shell,
                                      params.sub_part_crease, params.sub_part_width)
@@ -1978,13 +1969,19 @@ def _omega_pieces(pieces: tuple[np.ndarray, int], n: int, min_nodes: int) -> dic
     return info
 
 
-def _revise(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray, deep_codes: np.ndarray | None):
+def _refined(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray) -> np.ndarray:
+    """Node codes (C order) renumbered and refined onto the creases (:func:`_refine`), without its stats."""
+    return _refine(ctx, params, _renumber(codes)[0])[0]
+
+
+def _revise(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray, deep: np.ndarray | None = None):
     """Node codes (C order) → the labels that go to the points: renumbered, refined onto the creases, and
-    with ``regions='auto'`` part-merged and with the sub-parts added; the three stats entries."""
+    with ``regions='auto'`` part-merged and with the sub-parts added (from ``deep``, the refined deeper
+    partition); the three stats entries."""
     sorted_labels, _ = _renumber(codes)
     sorted_labels, refine = _refine(ctx, params, sorted_labels)
     sorted_labels, part_merge = _merge_parts(ctx, params, sorted_labels)
-    sorted_labels, sub_parts = _add_sub_parts(ctx, params, sorted_labels, deep_codes)
+    sorted_labels, sub_parts = _add_sub_parts(ctx, params, sorted_labels, deep)
     return sorted_labels, refine, part_merge, sub_parts
 
 
@@ -1997,7 +1994,6 @@ def _finish(
     modes: list[int],
     solve: dict,
     seconds: dict,
-    deep_codes: np.ndarray | None = None,
     revised: tuple | None = None,
 ):
     """Node codes (C order) → SegmentationResult: renumbering, points, coherent parts, stats.
@@ -2009,7 +2005,7 @@ def _finish(
 
     t0 = time.perf_counter()
     if revised is None:
-        revised = _revise(ctx, params, codes, deep_codes)
+        revised = _revise(ctx, params, codes)
     sorted_labels, refine, part_merge, sub_parts = revised
     node_labels = np.empty_like(sorted_labels)
     node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
@@ -2087,6 +2083,16 @@ def _finish(
     )
 
 
+def _split_on(splitter: _RecursiveSplitter, states: list, gains: list, counts: list, target: int, auto: bool,
+              max_regions: int, threshold: float) -> None:
+    """:meth:`_RecursiveSplitter.run` on from where the hierarchy stopped (its last state is the new run's
+    first), the new states, gains and region counts appended to one greedy sequence's lists."""
+    more, more_gains, _ = splitter.run(target, auto, max_regions, threshold)
+    states += more[1:]
+    gains += more_gains
+    counts += [int(np.unique(s).size) for s in more[1:]]
+
+
 def _deep_state(splitter: _RecursiveSplitter, states: list, gains: list, counts: list,
                 params: SegmentationParams) -> np.ndarray:
     """The hierarchy's partition where the automatic rule would stop with ``sub_part_split_threshold``
@@ -2102,11 +2108,9 @@ def _deep_state(splitter: _RecursiveSplitter, states: list, gains: list, counts:
         return None
 
     found = first()
-    if found is None:  # split on from where the hierarchy stopped (its last state is the new run's first)
-        more, more_gains, _ = splitter.run(1, True, params.sub_part_max_regions, params.sub_part_split_threshold)
-        states += more[1:]
-        gains += more_gains
-        counts += [int(np.unique(s).size) for s in more[1:]]
+    if found is None:
+        _split_on(splitter, states, gains, counts, 1, True, params.sub_part_max_regions,
+                  params.sub_part_split_threshold)
         found = first()
     return states[len(states) - 1 if found is None else found]
 
@@ -2213,26 +2217,24 @@ def segment_eigenfunctions_many(
         )
         counts = [int(np.unique(s).size) for s in states]
         capacities = ctx.crease_capacities(p0.refine_convex_weight, p0.open_shell)
-        deep_codes = None
+        deep_codes, deep = None, None  # the sub-parts' deeper partition, and refined (once, for both uses)
         if (auto or from_auto) and p0.sub_parts and capacities is not None:
             deep_codes = _deep_state(splitter, states, gains, counts, p0)
+            deep = _refined(ctx, p0, deep_codes)
         automatic = None  # regions='auto' as _finish takes it (revised), the merges that made it, its state
         if auto or from_auto:
             s_auto = int(auto_state)
             auto_codes, auto_merges = splitter.merge_to(states[s_auto], min(counts[s_auto], p0.max_regions))
-            automatic = (_revise(ctx, p0.model_copy(update={"regions": "auto"}), auto_codes, deep_codes),
+            automatic = (_revise(ctx, p0.model_copy(update={"regions": "auto"}), auto_codes, deep),
                          auto_merges, s_auto)
         deeper = None  # the deeper partition (refined) that regions above the automatic count come from
         if from_auto and capacities is not None and max(fixed) > int(automatic[0][0].max()) + 1:
             wide = p0.model_copy(update={"sub_part_max_regions": max(p0.sub_part_max_regions, max(fixed))})
             deep_k = _deep_state(splitter, states, gains, counts, wide)
             if np.unique(deep_k).size < max(fixed):  # the gain rule stopped it short of K: split on to K
-                more, more_gains, _ = splitter.run(max(fixed), False, p0.max_regions, p0.split_threshold)
-                states += more[1:]
-                gains += more_gains
-                counts += [int(np.unique(x).size) for x in more[1:]]
+                _split_on(splitter, states, gains, counts, max(fixed), False, p0.max_regions, p0.split_threshold)
                 deep_k = states[-1]
-            deeper, _ = _refine(ctx, p0, _renumber(deep_k)[0])
+            deeper = deep if deep_k is deep_codes else _refined(ctx, p0, deep_k)
         t1 = time.perf_counter()
         energy = splitter.total_sse - np.concatenate([[0.0], np.cumsum(gains)])
         for i in members:
