@@ -36,6 +36,7 @@ from volseg.evaluate import (
     BenchmarkConfig,
     _benchmark_solver,
     _default_psb_dir,
+    _mean_metrics,
     default_cache_dir,
     run_benchmark,
 )
@@ -46,13 +47,12 @@ METHODS = ("volumetric", "surface")
 
 
 def _averages(result: dict, exclude: set[str]) -> dict[str, list[float]]:
-    """Per protocol, the five metric means over the models not in ``exclude``."""
+    """Per protocol, the five metric means over the models not in ``exclude`` (the harness's own means)."""
     models = [m for m in result["models"] if m["model_id"] not in exclude]
     out = {}
     for proto in PROTOCOLS:
-        ok = [m for m in models if proto in m]
-        out[proto] = [float(np.mean([m[proto]["metrics"][k] for m in ok if m[proto]["metrics"][k] is not None]))
-                      for k in METRICS]
+        means = _mean_metrics([m[proto]["metrics"] for m in models if proto in m])
+        out[proto] = [means[k] for k in METRICS]
     return out
 
 
