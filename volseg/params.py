@@ -529,7 +529,9 @@ def stage_key(*parts: str) -> str:
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
 #: eigen 3: the zero modes of a shape in pieces in a fixed basis (volseg.eigen.canonical_null_space).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "6"}
+#: segmentation 7: a given K above the automatic count re-measures the candidates after each region it
+#: adds (volseg.segment.add_regions_to_k).
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "7"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

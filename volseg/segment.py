@@ -1525,14 +1525,16 @@ def merge_non_part_boundaries(
     return renumbered, {"merged": len(merged), "pairs": merged}
 
 
-def _deeper_regions_inside(lab: np.ndarray, deep: np.ndarray, graph: tuple[np.ndarray, np.ndarray]):
+def _deeper_regions_inside(lab: np.ndarray, deep: np.ndarray, graph: tuple[np.ndarray, np.ndarray],
+                           regions: Sequence[int] | None = None):
     """Each region of ``deep`` but the largest inside the region of ``lab`` that holds most of it.
 
     Yields ``(region, d, part, cut)``: the region of ``lab``, the deeper region's id, its nodes
     inside that region (bool over the nodes) and the edges of ``graph`` between them and the
     rest of the region (bool over the edges), in increasing region and deeper id; deeper regions
-    that touch nothing else of their region are left out.  :func:`add_salient_parts` and
-    :func:`add_regions_to_k` choose among these.
+    that touch nothing else of their region are left out.  ``regions`` limits it to those regions
+    of ``lab`` (default all).  :func:`add_salient_parts` and :func:`add_regions_to_k` choose
+    among these.
     """
     rows, cols = graph
     k, k_deep = int(lab.max(initial=0)) + 1, int(deep.max(initial=0)) + 1
@@ -1540,7 +1542,7 @@ def _deeper_regions_inside(lab: np.ndarray, deep: np.ndarray, graph: tuple[np.nd
     np.add.at(overlap, (deep, lab), 1)
     owner = overlap.argmax(axis=1)
     deep_size = overlap.sum(axis=1)
-    for region in range(k):
+    for region in (range(k) if regions is None else sorted(regions)):
         inside = np.flatnonzero((owner == region) & (deep_size > 0))
         if inside.size < 2:
             continue
@@ -1637,9 +1639,11 @@ def add_regions_to_k(
     nodes, and within each region every deeper region but the largest is a candidate (its
     nodes inside that region), ranked by the mean of ``capacities`` over the edges between
     it and the rest of the region — the most concave boundary first, as people cut along
-    concave creases (the minima rule), ties by region and deeper region id.  Candidates
-    become regions of their own in that order until ``k`` regions are there (or none is
-    left).  Every result is a refinement of ``labels``.
+    concave creases (the minima rule), ties by region and deeper region id.  The first
+    candidate becomes a region of its own, the candidates left in the region it came from are
+    measured again (their boundary with the rest of it has lost the edges to the new region),
+    and so on until ``k`` regions are there (or none is left).  Every result is a refinement
+    of ``labels``.
 
     Parameters
     ----------
@@ -1665,21 +1669,25 @@ def add_regions_to_k(
     lab = np.asarray(labels, dtype=np.int64)
     deep = np.asarray(deep_labels, dtype=np.int64)
     caps = np.asarray(capacities, dtype=np.float64)
-    n_regions = int(lab.max(initial=0)) + 1
-    candidates = sorted((float(caps[cut].mean()), region, d)
-                        for region, d, _, cut in _deeper_regions_inside(lab, deep, graph))
-    out, present, added = lab.copy(), int(np.unique(lab).size), 0
-    for _, region, d in candidates:
-        if present >= k:
-            break
-        part = (out == region) & (deep == d)
-        if not part.any() or np.array_equal(part, out == region):
-            continue  # taken by an earlier candidate, or it would empty its region
-        out[part] = n_regions + added
+
+    def measured(out: np.ndarray, regions=None) -> dict[tuple[int, int], float]:
+        return {(region, d): float(caps[cut].mean())
+                for region, d, _, cut in _deeper_regions_inside(out, deep, graph, regions)}
+
+    out = lab.copy()
+    candidates = measured(out)  # (region, deeper id) → mean capacity of its boundary in the region
+    n_candidates, present, added = len(candidates), int(np.unique(lab).size), 0
+    while present < k and candidates:
+        region, d = min(candidates, key=lambda key: (candidates[key], *key))
+        out[(out == region) & (deep == d)] = int(out.max()) + 1
         added += 1
         present += 1
+        # the new region holds only d, so it has no candidates; those left in `region` have a new
+        # boundary with its rest, the others are as they were
+        candidates = {key: c for key, c in candidates.items() if key[0] != region}
+        candidates.update(measured(out, [region]))
     renumbered, _ = _renumber(out)
-    return renumbered, {"added": added, "candidates": len(candidates)}
+    return renumbered, {"added": added, "candidates": n_candidates}
 
 
 # --------------------------------------------------------------------------- pipeline stage

@@ -847,6 +847,31 @@ def test_a_given_k_above_the_automatic_count_adds_the_most_concave_deeper_region
     assert refined.max() == 2 and all(np.unique(halves[refined == r]).size == 1 for r in range(3))
 
 
+def test_a_given_k_measures_the_candidates_again_after_each_region_it_adds():
+    """add_regions_to_k on a hand-made graph: one automatic region, deeper regions D0 (nodes 0–5, the
+    largest, stays), D1 (6, 7), D2 (8, 9), D3 (10, 11).  Boundaries in the region, by capacity: D1–D0
+    0.7, D1–D2 0.1, D2–D0 0.1, D3–D0 0.5.  D2 (mean 0.1) goes first.  Then D1's boundary with the rest of
+    the region is only its edge to D0 (0.7), so D3 (0.5) goes second; measured once, before D2 left,
+    D1 would have had (0.7 + 0.1) / 2 = 0.4 and gone instead."""
+    inner = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (6, 7), (8, 9), (10, 11)]
+    cut = {(0, 6): 0.7, (7, 8): 0.1, (1, 8): 0.1, (2, 10): 0.5}
+    edges = inner + list(cut)
+    graph = (np.array([a for a, _ in edges]), np.array([b for _, b in edges]))
+    capacities = np.array([1.0] * len(inner) + list(cut.values()))
+    auto = np.zeros(12, dtype=np.int64)
+    deep = np.array([0] * 6 + [1, 1, 2, 2, 3, 3])
+    two, info = S.add_regions_to_k(auto, deep, graph, capacities, 2)
+    assert info == {"added": 1, "candidates": 3}
+    assert np.unique(two[8:10]).size == 1 and np.all(two[:8] != two[8]) and np.all(two[10:] != two[8])
+    three, info = S.add_regions_to_k(auto, deep, graph, capacities, 3)
+    assert info["added"] == 2 and three.max() == 2
+    assert np.unique(three[10:]).size == 1 and three[10] != three[0] and three[10] != three[8]
+    assert np.all(three[:8] == three[0])  # D1 stays with D0
+    four, info = S.add_regions_to_k(auto, deep, graph, capacities, 4)
+    assert info["added"] == 3 and all(np.unique(four[deep == d]).size == 1 for d in range(4))
+    assert np.unique(four).size == 4
+
+
 def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_values(dumbbell_pipeline):
     """open_shell only matters where Ω encloses nothing; on the dumbbell's closed shell both values
     give the one channel, computed once."""
