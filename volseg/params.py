@@ -395,7 +395,8 @@ class SegmentationParams(_Model):
         "partition regions = 'auto' gives (its refinement, part merge and sub-parts included) — fewer "
         "regions by merging the adjacent pair whose merge raises the energy least, more by making regions "
         "of the deeper partition (sub_part_split_threshold, at least K regions) inside its regions, the "
-        "one with the most concave boundary (lowest mean crease capacity) first; K equal to the automatic "
+        "one with the most concave boundary (lowest mean crease capacity) first, measured again after each "
+        "one added; K equal to the automatic "
         "count gives the automatic result, and every K is a coarsening or a refinement of it.  Where there "
         "are no creases to rank by (the shell encloses nothing and open_shell = 'skip') or the deeper "
         "partition has fewer than K regions, more regions come from the hierarchy instead.  "
@@ -529,6 +530,7 @@ def stage_key(*parts: str) -> str:
 #: by an older version are not served as this version's results.
 #: eigen 2: Gauss points from the spline of log φ (volseg.fem), not of φ.
 #: eigen 3: the zero modes of a shape in pieces in a fixed basis (volseg.eigen.canonical_null_space).
+#: segmentation 6: a given K of recursive splits from the automatic partition (fixed_k 'from-auto').
 #: segmentation 7: a given K above the automatic count re-measures the candidates after each region it
 #: adds (volseg.segment.add_regions_to_k).
 STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "7"}

@@ -1676,12 +1676,11 @@ def add_regions_to_k(
 
     out = lab.copy()
     candidates = measured(out)  # (region, deeper id) → mean capacity of its boundary in the region
-    n_candidates, present, added = len(candidates), int(np.unique(lab).size), 0
-    while present < k and candidates:
+    n_candidates, start, added = len(candidates), int(np.unique(lab).size), 0
+    while start + added < k and candidates:
         region, d = min(candidates, key=lambda key: (candidates[key], *key))
         out[(out == region) & (deep == d)] = int(out.max()) + 1
         added += 1
-        present += 1
         # the new region holds only d, so it has no candidates; those left in `region` have a new
         # boundary with its rest, the others are as they were
         candidates = {key: c for key, c in candidates.items() if key[0] != region}
