@@ -189,19 +189,22 @@ class Segmentation(BaseModel):
     cleanup: dict = Field(description="The coherent-parts clean-up: enabled, merged_pieces, merged_points, "
                           "min_points, knn, … (docs/method.md §7).")
     refine: dict = Field(description="Boundaries on creases: enabled, applied (false with a reason when Ω "
-                         "encloses nothing and open_shell is 'skip'), enclosed (whether Ω's shell enclosed a "
-                         "solid), pairs, moved_nodes, hops (docs/method.md §7).")
+                         "encloses nothing and open_shell is 'skip', or 'auto' decided 'skip'), enclosed (whether Ω's "
+                         "shell enclosed a solid; when not, open_shell_used and with 'auto' the scatter it was "
+                         "decided by), pairs, moved_nodes, hops (docs/method.md §7).")
     thickness: dict = Field(description="The thickness channel of recursive splits: enabled, applied (false "
                             "with a reason for Algorithms 1 and 2, and when Ω encloses nothing and open_shell is "
-                            "'skip' or the measure is the shape diameter), weight, smoothing, measure, "
-                            "open_shell, enclosed, median_diameter (model units) (docs/method.md §6).")
+                            "'skip' (or 'auto' decided 'skip') or the measure is the shape diameter), weight, "
+                            "smoothing, measure, open_shell, enclosed, open_shell_used and scatter (when Ω "
+                            "encloses nothing: the value used, and the points' surface scatter that 'auto' "
+                            "decided by), median_diameter (model units) (docs/method.md §6).")
     part_merge: dict = Field(description="Regions merged across boundaries that are no part boundary (regions "
                              "'auto', and a given K taken from its partition, fixed_k 'from-auto'): enabled, applied (false with a reason when Ω encloses nothing and "
-                             "open_shell is 'skip'), merged (pairs), pairs (capacity, thickness_ratio, width of "
+                             "open_shell is 'skip' or 'auto' decided 'skip'), merged (pairs), pairs (capacity, thickness_ratio, width of "
                              "each) (docs/method.md §7).")
     sub_parts: dict = Field(description="Parts bounded by a concave crease added from deeper in the hierarchy "
                             "(regions 'auto', and a given K taken from its partition): enabled, applied (false with a reason when Ω encloses nothing "
-                            "and open_shell is 'skip'), added (parts), deep_regions, parts (capacity, width, nodes "
+                            "and open_shell is 'skip' or 'auto' decided 'skip'), added (parts), deep_regions, parts (capacity, width, nodes "
                             "of each) (docs/method.md §7).")
     fixed_k: dict | None = Field(
         None, description="How a given K of recursive splits was reached (null for regions 'auto' and "

@@ -144,10 +144,15 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
     g.add_argument("--thickness-weight", type=float, default=s.thickness_weight,
                    help="recursive splits: weight of the thickness channel appended to the eigenfunctions "
                         "(0 = eigenfunctions only)")
-    g.add_argument("--open-shell", choices=["skip", "as-filled"], default=s.open_shell,
+    g.add_argument("--open-shell", choices=["auto", "skip", "as-filled"], default=s.open_shell,
                    help="when the shell encloses nothing: do without the thickness channel and the refinement "
-                        "('skip'), or take Ω itself as the filled shape for both ('as-filled': better on noisy "
-                        "thin walls, worse on open scans)")
+                        "('skip'), take Ω itself as the filled shape for both ('as-filled': better on noisy "
+                        "thin walls, worse on open scans), or 'as-filled' when the points scatter off their "
+                        "surface by more than --open-shell-scatter, else 'skip' ('auto')")
+    g.add_argument("--open-shell-scatter", type=float, default=s.open_shell_scatter,
+                   help="--open-shell auto: the surface scatter (median √(λ0/λ1) of 16-neighbour covariances; "
+                        "0 on a plane, about 0.5 for noise of half a point spacing) above which a shell that "
+                        "encloses nothing is taken as filled")
     g.add_argument("--thickness-measure", choices=["local", "shape-diameter"], default=s.thickness_measure,
                    help="recursive splits: the local thickness of the filled shape (the largest inscribed ball "
                         "containing the node) or the shape diameter of the enclosed solid (a cone of inward rays)")
@@ -200,6 +205,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               sub_part_width=a.sub_part_width, fixed_k=a.fixed_k,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
                               thickness_measure=a.thickness_measure, open_shell=a.open_shell,
+                              open_shell_scatter=a.open_shell_scatter,
                               cleanup_scope=a.cleanup_scope,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)

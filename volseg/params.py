@@ -287,13 +287,24 @@ class SegmentationParams(_Model):
     thickness_smoothing: int = Field(
         20, ge=0, le=500, description="Rounds of neighbour averaging of the log thickness on Ω's grid graph."
     )
-    open_shell: Literal["skip", "as-filled"] = Field(
-        "skip",
+    open_shell: Literal["auto", "skip", "as-filled"] = Field(
+        "auto",
         description="When Ω's shell encloses nothing (an open scan, or thin walls the shell fills, as under "
         "noise): 'skip' = no thickness channel and no refinement; 'as-filled' = Ω itself is the filled "
         "shape — the local thickness and the refinement's normals are Ω's: better on noisy thin-walled "
         "shapes, worse on open ones (the shape diameter needs an enclosed solid and is skipped either "
-        "way).  See docs/method.md §6–7.",
+        "way); 'auto' (the default) = 'as-filled' when the points scatter off their surface by more than "
+        "open_shell_scatter (noise fills thin walls), else 'skip' (a clean open surface).  See "
+        "docs/method.md §6–7.",
+    )
+    open_shell_scatter: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="open_shell 'auto': the surface scatter (median over the points of √(λ0/λ1) of the "
+        "covariance of their 16 nearest neighbours: 0 on a plane, 0.0–0.45 on most clean meshes, about 0.5 for "
+        "noise of half a point spacing, 0.75 for points in a ball) above which a shell that encloses "
+        "nothing is taken as filled.",
     )
     cleanup: bool = Field(
         True,
@@ -533,7 +544,9 @@ def stage_key(*parts: str) -> str:
 #: segmentation 6: a given K of recursive splits from the automatic partition (fixed_k 'from-auto').
 #: segmentation 7: a given K above the automatic count re-measures the candidates after each region it
 #: adds (volseg.segment.add_regions_to_k).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "7"}
+#: segmentation 8: open_shell 'auto' (the new default) takes a shell that encloses nothing as filled
+#: when the points scatter off their surface (volseg.radii.surface_scatter).
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "8"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

@@ -34,6 +34,8 @@ from .params import DensityParams
 log = logging.getLogger(__name__)
 
 _LOCAL_SCALE_NEIGHBOURS = 6
+#: Points whose neighbourhood covariances :func:`surface_scatter` takes at a time (bounded memory).
+_SCATTER_CHUNK = 65536
 
 
 def delaunay_edges(points: np.ndarray) -> np.ndarray:
@@ -107,3 +109,47 @@ def point_radii(points: np.ndarray, params: DensityParams = DensityParams()) -> 
     if params.radii == "knn":
         return knn_radii(points, params.knn)
     return delaunay_radii(points, params.long_edge_factor)
+
+
+def surface_scatter(points: np.ndarray, neighbours: int = 16) -> float:
+    """How far the points scatter off a surface, relative to their spacing along it.
+
+    For every point the covariance of its ``neighbours`` nearest points (itself
+    included) has eigenvalues λ0 ≤ λ1 ≤ λ2; on a surface λ0 is the spread across
+    it and λ1 the spread along it.  The result is the median over the points of
+    √(λ0 / λ1): 0 for points on a plane, small for a clean sample of a smooth
+    surface (curvature and uneven vertices give 0.0–0.45 on 36 of the 38 PSB meshes;
+    the Octopuses' clustered vertices 0.71 and 0.80), about 0.75 for points scattered
+    in a ball.  Gaussian noise of half a point
+    spacing across the surface gives about 0.5, of one spacing 0.6–0.8 (the PSB
+    meshes with 0.5 % and 1 % of their diagonal).  It is scale-free and does not
+    depend on the order of the points.
+
+    Used by ``open_shell='auto'`` (:class:`~volseg.params.SegmentationParams`): where
+    the shell encloses nothing, scattered points mean thin walls the noisy shell
+    fills, clean ones an open surface (docs/method.md §6).
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+        Distinct points.
+    neighbours : int
+        Size of each point's neighbourhood (at most N).
+
+    Returns
+    -------
+    float
+        The median of √(λ0 / λ1); 0 for fewer than 3 points.
+    """
+    n = points.shape[0]
+    k = min(int(neighbours), n)
+    if k < 3:
+        return 0.0
+    _, idx = cKDTree(points).query(points, k=k)
+    scatter = np.empty(n)
+    for start in range(0, n, _SCATTER_CHUNK):
+        block = points[idx[start:start + _SCATTER_CHUNK]]  # (chunk, k, 3)
+        block = block - block.mean(axis=1, keepdims=True)
+        lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", block, block))
+        scatter[start:start + _SCATTER_CHUNK] = np.sqrt(np.clip(lam[:, 0], 0.0, None) / np.maximum(lam[:, 1], 1e-300))
+    return float(np.median(scatter))

@@ -57,6 +57,7 @@ import scipy.sparse as sp
 from .creases import crease_capacities, solid_normals, solid_of_shell
 from .errors import InputError, NumericalError
 from .params import SegmentationParams
+from .radii import surface_scatter
 from .thickness import filled_shape, thickness_channel
 
 log = logging.getLogger(__name__)
@@ -83,8 +84,6 @@ _DEFAULTS = SegmentationParams()
 #: mean of the ring node's neighbours in Ω.
 _EXTENSION_STEPS = 32
 _PROGRESS_EVERY = 10
-#: Why the thickness channel, the refinement and the part merge are left out of an open shell.
-_NOTHING_ENCLOSED = "the shell encloses nothing (open_shell = 'skip')"
 
 
 # --------------------------------------------------------------------------- operator
@@ -1835,6 +1834,39 @@ class _StageContext:
                                                          int(smoothing), measure)
         return self._thickness[key]
 
+    @cached_property
+    def scatter(self) -> float:
+        """:func:`~volseg.radii.surface_scatter` of the points (``open_shell='auto'`` reads it)."""
+        return surface_scatter(self.points)
+
+    def open_shell(self, params: SegmentationParams) -> str:
+        """``params.open_shell`` with ``'auto'`` decided: where Ω encloses nothing, ``'as-filled'`` when
+        the points scatter off their surface by more than ``open_shell_scatter`` — noise across the
+        surface fills thin walls, so the shell is the filled shape — and ``'skip'`` for points on a
+        surface, an open scan (docs/method.md §6).  Where Ω encloses a solid the value changes nothing."""
+        if params.open_shell != "auto":
+            return params.open_shell
+        if self.solid is not None:
+            return "skip"
+        return "as-filled" if self.scatter > params.open_shell_scatter else "skip"
+
+    def nothing_enclosed(self, params: SegmentationParams) -> str:
+        """Why the thickness channel, the refinement, the part merge and the sub-parts are left out."""
+        if params.open_shell == "auto":
+            return (f"the shell encloses nothing and the points lie on a surface (open_shell = 'auto': "
+                    f"scatter {self.scatter:.2f} <= {params.open_shell_scatter:g})")
+        return "the shell encloses nothing (open_shell = 'skip')"
+
+    def open_shell_stats(self, params: SegmentationParams) -> dict:
+        """``enclosed``, and where Ω encloses nothing the ``open_shell`` value used (and with ``'auto'``
+        the ``scatter`` it was decided by), for the stats entries."""
+        if self.solid is not None:
+            return {"enclosed": True}
+        info = {"enclosed": False, "open_shell_used": self.open_shell(params)}
+        if params.open_shell == "auto":
+            info["scatter"] = self.scatter
+        return info
+
     def crease_capacities(self, convex_weight: float, open_shell: str = "skip") -> np.ndarray | None:
         """:func:`crease_capacities` of the node graph with :attr:`crease_normals`; None when Ω encloses no
         solid and ``open_shell`` is ``"skip"``."""
@@ -1863,12 +1895,12 @@ def _with_thickness(ctx: _StageContext, params: SegmentationParams, feats: np.nd
     if not info["enabled"]:
         return feats, info
     t0 = time.perf_counter()
-    found = ctx.thickness(params.thickness_smoothing, params.thickness_measure, params.open_shell)
-    info["enclosed"] = ctx.solid is not None
+    found = ctx.thickness(params.thickness_smoothing, params.thickness_measure, ctx.open_shell(params))
+    info.update(ctx.open_shell_stats(params))
     if found is None:
         info["reason"] = ("the shell encloses nothing (no solid for the shape diameter's rays)"
                           if params.thickness_measure == "shape-diameter" else
-                          _NOTHING_ENCLOSED)
+                          ctx.nothing_enclosed(params))
         return feats, info
     channel, diameter = found
     spacing = float(ctx.eig.grid.spacing)
@@ -1894,10 +1926,10 @@ def _refine(ctx: "_StageContext", params: SegmentationParams, labels: np.ndarray
             "hops": int(params.refine_hops)}
     if not params.refine or labels.max(initial=0) < 1:
         return labels, info
-    info["enclosed"] = ctx.solid is not None
-    capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
+    info.update(ctx.open_shell_stats(params))
+    capacities = ctx.crease_capacities(params.refine_convex_weight, ctx.open_shell(params))
     if capacities is None:
-        info["reason"] = _NOTHING_ENCLOSED
+        info["reason"] = ctx.nothing_enclosed(params)
         return labels, info
     refined, moved = refine_boundaries(labels, ctx.node_graph, capacities, params.refine_hops)
     refined, _ = _renumber(refined)
@@ -1911,10 +1943,10 @@ def _merge_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.nd
     if not info["enabled"] or labels.max(initial=0) < 1:
         return labels, info
     t0 = time.perf_counter()
-    capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
-    found = ctx.thickness(params.thickness_smoothing, "local", params.open_shell)
+    capacities = ctx.crease_capacities(params.refine_convex_weight, ctx.open_shell(params))
+    found = ctx.thickness(params.thickness_smoothing, "local", ctx.open_shell(params))
     if capacities is None or found is None:
-        info["reason"] = _NOTHING_ENCLOSED
+        info["reason"] = ctx.nothing_enclosed(params)
         return labels, info
     merged, stats = merge_non_part_boundaries(
         labels, ctx.node_graph, capacities, found[1], ctx.shell,
@@ -1935,9 +1967,9 @@ def _add_sub_parts(ctx: "_StageContext", params: SegmentationParams, labels: np.
     if not info["enabled"]:
         return labels, info
     t0 = time.perf_counter()
-    capacities = ctx.crease_capacities(params.refine_convex_weight, params.open_shell)
+    capacities = ctx.crease_capacities(params.refine_convex_weight, ctx.open_shell(params))
     if capacities is None:
-        info["reason"] = _NOTHING_ENCLOSED
+        info["reason"] = ctx.nothing_enclosed(params)
         return labels, info
     if deep is None:  # the caller split no further (it does whenever there are capacities)
         return labels, info
@@ -2223,7 +2255,7 @@ def segment_eigenfunctions_many(
             progress=part(len(paper) + gi),
         )
         counts = [int(np.unique(s).size) for s in states]
-        capacities = ctx.crease_capacities(p0.refine_convex_weight, p0.open_shell)
+        capacities = ctx.crease_capacities(p0.refine_convex_weight, ctx.open_shell(p0))
         deep_codes, deep = None, None  # the sub-parts' deeper partition, and refined (once, for both uses)
         if (auto or from_auto) and p0.sub_parts and capacities is not None:
             deep_codes = _deep_state(splitter, states, gains, counts, p0)

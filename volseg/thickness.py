@@ -16,9 +16,11 @@ whole and a cut at a change of thickness worth more.
   measures the thin parts the shell fills (thin walls, and under noise thin legs) as the
   shell's thickness there, where the shape diameter's rays find no solid of their own: noise
   thickens the filled shape a little everywhere instead of removing the inside of thin parts.
-  Where the shell encloses no solid the segmentation skips it by default (on an open shell,
-  Ω alone, it measures the shell, not the shape, and made the benchmark worse);
-  ``SegmentationParams.open_shell = "as-filled"`` measures Ω itself there;
+  Where the shell encloses no solid the segmentation skips it on a clean open surface (on an
+  open shell, Ω alone, it measures the shell, not the shape, and made the benchmark worse) and
+  measures Ω itself where the points scatter off their surface, noisy thin walls the shell
+  fills (``SegmentationParams.open_shell``: ``"auto"`` decides, ``"skip"`` and ``"as-filled"``
+  force either);
 * :func:`shape_diameter` (``"shape-diameter"``) — per node of Ω, the median length of the
   chords a cone of rays around the inward normal cuts from the solid
   (:func:`volseg.creases.solid_of_shell`, normals :func:`volseg.creases.solid_normals`), in

@@ -17,7 +17,8 @@ from volseg.eigen import solve_eigenpairs
 from volseg.fem import assemble
 from volseg.params import DensityParams, EigenParams, GridParams
 from volseg.pipeline import compute_density, compute_eigen
-from volseg.radii import delaunay_radii, knn_radii
+from volseg import radii as radii_module
+from volseg.radii import delaunay_radii, knn_radii, surface_scatter
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +44,43 @@ def test_radii_measure_sampling_not_the_hollow_inside():
     assert r.max() < 2 * spacing
     # the knn estimate agrees within 10 %
     assert abs(knn_radii(pts).mean() / r.mean() - 1) < 0.1
+
+
+def test_surface_scatter_of_a_noisy_plane_matches_the_regression_residual():
+    """Points on a unit square grid with Gaussian noise σ ≪ 1 across it, 13 neighbours (the point and its
+    three full rings: Σ x² = 14 per axis).  The smallest eigenvalue of the neighbourhood's scatter matrix
+    is the residual of the plane fitted to the 13 heights, σ² χ² with 13 − 3 = 10 degrees of freedom, so
+    the median of √(λ0 / λ1) is σ √(10 / 14) (1 − 2 / 90)^{3/2} (Wilson–Hilferty's median of χ²₁₀)."""
+    grid = np.stack(np.meshgrid(np.arange(80.0), np.arange(80.0)), axis=-1).reshape(-1, 2)
+    sigma = 0.02
+    expected = sigma * np.sqrt(10 / 14) * (1 - 2 / 90) ** 1.5
+    for seed in range(3):
+        noisy = np.c_[grid, np.random.default_rng(seed).normal(0.0, sigma, len(grid))]
+        assert surface_scatter(noisy, 13) == pytest.approx(expected, rel=0.05)
+    assert surface_scatter(np.c_[grid, np.zeros(len(grid))]) < 1e-6  # on the plane: nothing across it
+
+
+def test_surface_scatter_is_scale_free_and_grows_with_the_noise(monkeypatch):
+    """A clean sphere is a surface (≪ 0.5), points in a cube have no surface (≈ 0.75); noise of about one
+    spacing across the sphere lands in between and above the 'auto' open-shell threshold, and the value
+    neither depends on the frame, the scale or the order of the points nor on the chunking."""
+    rng = np.random.default_rng(0)
+    sphere = shapes.fibonacci_sphere(4000)
+    spacing = np.sqrt(4 * np.pi / 4000)
+    values = [surface_scatter(sphere + rng.normal(0.0, f * spacing, sphere.shape)) for f in (0.0, 0.25, 0.5, 1.0)]
+    assert values[0] < 0.1 and values == sorted(values) and values[-1] > 0.5
+    assert 0.65 < surface_scatter(rng.uniform(0, 1, (4000, 3))) < 0.85
+    noisy = sphere + rng.normal(0.0, 0.5 * spacing, sphere.shape)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    moved = 7.5 * noisy[rng.permutation(len(noisy))] @ q.T + np.array([3.0, -1.0, 40.0])
+    assert surface_scatter(moved) == pytest.approx(surface_scatter(noisy), rel=1e-6)
+    # the chunked covariances against one eigen-decomposition per point (numpy's own cov)
+    from scipy.spatial import cKDTree
+    small = noisy[:1500]
+    _, idx = cKDTree(small).query(small, k=16)
+    direct = np.median([np.sqrt(max(w[0], 0) / w[1]) for w in (np.linalg.eigvalsh(np.cov(small[i].T)) for i in idx)])
+    monkeypatch.setattr(radii_module, "_SCATTER_CHUNK", 97)
+    assert surface_scatter(small) == pytest.approx(direct, rel=1e-9)
 
 
 def test_density_matches_direct_gaussian_sum(sphere_points):

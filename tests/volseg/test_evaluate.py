@@ -469,6 +469,34 @@ def test_open_shell_thickness_and_refinement(measure, open_shell):
                 assert "encloses nothing" in rf["reason"]
 
 
+def test_open_shell_auto_tells_a_clean_open_surface_from_scattered_points():
+    """open_shell 'auto' (the default) decides by the points' surface scatter where Ω encloses nothing.  The
+    clean hemisphere is an open surface (scatter ≪ 0.5): 'skip', the same labels as asking for it.  With
+    Gaussian noise of one point spacing the points scatter off their surface (> 0.5), as in a noisy thin
+    wall the shell fills: 'as-filled', the thickness channel and the refinement applied, the same labels as
+    asking for 'as-filled'.  On the closed sphere nothing is decided and nothing is reported."""
+    sphere = shapes.sphere(2500, seed=3)
+    spacing = float(np.sqrt(4 * np.pi / 2500))
+    hemisphere = sphere[sphere[:, 2] > 0.1]
+    noisy = hemisphere + np.random.default_rng(5).normal(0.0, spacing, hemisphere.shape)
+    for points, chosen in ((hemisphere, "skip"), (noisy, "as-filled")):
+        dens = compute_density(points)
+        eig = compute_eigen(dens, EigenParams(k=8))
+        auto = compute_segmentation(dens, eig, SegmentationParams(regions="auto"))
+        th = auto.stats["thickness"]
+        assert th["open_shell"] == "auto" and th["enclosed"] is False and th["open_shell_used"] == chosen
+        assert (th["scatter"] > 0.5) is (chosen == "as-filled")
+        assert th["applied"] is (chosen == "as-filled")
+        if chosen == "skip":
+            assert th["scatter"] < 0.25 and "the points lie on a surface" in th["reason"]
+        explicit = compute_segmentation(dens, eig, SegmentationParams(regions="auto", open_shell=chosen))
+        np.testing.assert_array_equal(auto.labels, explicit.labels)
+        assert explicit.stats["thickness"]["open_shell_used"] == chosen and "scatter" not in explicit.stats["thickness"]
+    dens = compute_density(sphere)
+    closed = compute_segmentation(dens, compute_eigen(dens, EigenParams(k=8)), SegmentationParams(regions="auto"))
+    assert closed.stats["thickness"]["enclosed"] is True and "open_shell_used" not in closed.stats["thickness"]
+
+
 def test_auto_k_merges_a_cup_cut_across_its_body(tmp_path):
     """Cup 34: the splits cut the cup's wall across (no crease there, one thickness on both sides), which
     no person does; the part merge joins the two and the scores against the 13 human segmentations
@@ -499,6 +527,31 @@ def test_auto_k_merges_a_cup_cut_across_its_body(tmp_path):
     assert split["regions"] == 4 and not split["part_merge"]["enabled"]
     assert split["metrics"]["RI_error"] > merged["metrics"]["RI_error"] + 0.15
     assert split["metrics"]["HD"] > merged["metrics"]["HD"] + 0.1
+
+
+def test_noisy_thin_walls_keep_the_thickness_channel(tmp_path):
+    """Glasses 52 with Gaussian noise of 1 % of its diagonal (about one point spacing): the noisy shell fills
+    the thin frame and encloses nothing, but the points scatter off their surface (scatter > 0.5), so
+    open_shell 'auto' takes the shell as the filled shape and keeps the thickness channel, the refinement
+    and the part merge; against the 9 human segmentations Rand Index error, Hamming distance and the
+    consistency errors are well below those of 'skip', which does without them."""
+    from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, evaluate_model, load_models
+
+    model = load_models(shared_path("psb"), ["52"])[0]
+    cache = StageCache(tmp_path / "cache")
+    runs = {}
+    for mode in ("auto", "skip"):
+        config = BenchmarkConfig(protocols=("auto",), noise=0.01,
+                                 segmentation=BENCHMARK_SEGMENTATION.model_copy(update={"open_shell": mode}))
+        runs[mode] = evaluate_model(model, config, cache)["auto"]
+    th = runs["auto"]["thickness"]
+    assert th["enclosed"] is False and th["scatter"] > 0.5 and th["open_shell_used"] == "as-filled"
+    assert th["applied"] and runs["auto"]["refine"]["applied"] and runs["auto"]["part_merge"]["applied"]
+    assert not runs["skip"]["thickness"]["applied"] and runs["skip"]["thickness"]["open_shell_used"] == "skip"
+    auto, skip = runs["auto"]["metrics"], runs["skip"]["metrics"]
+    assert auto["RI_error"] < skip["RI_error"] - 0.02 and auto["HD"] < skip["HD"] - 0.02, (auto, skip)
+    assert auto["GCE_facecount"] < skip["GCE_facecount"] - 0.05, (auto, skip)
+    assert auto["LCE_facecount"] < skip["LCE_facecount"] - 0.05, (auto, skip)
 
 
 def test_auto_k_adds_the_legs_of_a_table(tmp_path):
