@@ -388,8 +388,11 @@ def cmd_segment(a) -> int:
     th = seg.stats.get("thickness", {})
     features = f"modes {seg.modes}"
     if th.get("applied"):
+        filled = ""
+        if th.get("open_shell_used") == "as-filled":  # an open shell measured as the filled shape
+            filled = ", the open shell taken as filled" + (f": scatter {th['scatter']:.2f}" if "scatter" in th else "")
         features += (f" + thickness ({th['measure']}, weight {th['weight']:g}, "
-                     f"median {th['median_diameter']:.3g})")
+                     f"median {th['median_diameter']:.3g}{filled})")
     elif th.get("enabled") and th.get("reason"):
         features += f" (no thickness: {th['reason']})"
     print(

@@ -289,7 +289,10 @@ def _significant_lines(text: str) -> list[tuple[int, str]]:
 
 
 def _as_points(columns: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(columns, dtype=np.float64)
+    # a damaged file's values may not fit float64 (NaN or overflow); read_cloud refuses them next
+    # (_check_finite) with the row, so numpy's warning says nothing the error does not
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.ascontiguousarray(columns, dtype=np.float64)
 
 
 # --------------------------------------------------------------------------- PLY

@@ -66,3 +66,28 @@ def test_help_lists_every_option_with_default():
     for opt in ("--regions", "--modes", "--mu", "--k", "--operator", "--normal-weight", "--resolution", "--solver"):
         assert opt in r.stdout
     assert "default" in r.stdout
+
+
+def test_segment_says_when_an_open_shell_is_taken_as_filled(tmp_path):
+    """A noisy hemisphere (noise of one point spacing) encloses nothing and its points scatter: the summary
+    line says the open shell was taken as filled and gives the scatter, which is volseg.radii's on the same
+    points; with --open-shell skip it says why there is no thickness channel."""
+    from volseg import shapes
+    from volseg.radii import surface_scatter
+
+    sphere = shapes.sphere(2500, seed=3)
+    hemisphere = sphere[sphere[:, 2] > 0.1]
+    noisy = hemisphere + np.random.default_rng(5).normal(0.0, np.sqrt(4 * np.pi / 2500), hemisphere.shape)
+    cloud = tmp_path / "noisy_hemisphere.xyz"
+    np.savetxt(cloud, noisy, fmt="%.9f")
+    points = read_cloud(cloud).points
+    expected = f"the open shell taken as filled: scatter {surface_scatter(points):.2f})"
+    r = _volseg("segment", str(cloud), "-o", str(tmp_path / "auto.ply"), "--regions", "auto", "--k", "8")
+    assert r.returncode == 0, r.stderr
+    assert "+ thickness (local" in r.stdout and expected in r.stdout, r.stdout
+    labels = plyfile.PlyData.read(str(tmp_path / "auto.ply"))["vertex"]["label"]
+    assert len(labels) == len(points) and np.unique(labels).size > 1
+    r = _volseg("segment", str(cloud), "-o", str(tmp_path / "skip.ply"), "--regions", "auto", "--k", "8",
+                "--open-shell", "skip")
+    assert r.returncode == 0, r.stderr
+    assert "(no thickness: the shell encloses nothing (open_shell = 'skip'))" in r.stdout, r.stdout
