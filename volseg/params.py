@@ -302,7 +302,7 @@ class SegmentationParams(_Model):
         ge=0,
         le=1,
         description="open_shell 'auto': the surface scatter (median over the points of √(λ0/λ1) of the "
-        "covariance of their 16 nearest neighbours: 0 on a plane, 0.0–0.45 on most clean meshes, about 0.5 for "
+        "covariance of their 16 nearest neighbours: 0 on a plane, 0.00–0.44 on most clean meshes, about 0.5 for "
         "noise of half a point spacing, 0.75 for points in a ball) above which a shell that encloses "
         "nothing is taken as filled.",
     )
@@ -353,7 +353,7 @@ class SegmentationParams(_Model):
         "part_merge_thickness_ratio) and it is wide (length ≥ part_merge_width × √(area of the larger "
         "region)): a cut across one body, which the eigenfunctions make and people do not.  Each region "
         "merges at most once.  Needs the refinement's normals and the local thickness, so it is skipped "
-        "when the shell encloses nothing and open_shell = 'skip'.  See docs/method.md §7.",
+        "when the shell encloses nothing and open_shell is 'skip' (or 'auto' decides so).  See docs/method.md §7.",
     )
     part_merge_crease: float = Field(
         0.6, gt=0, le=1,
@@ -378,8 +378,8 @@ class SegmentationParams(_Model):
         "region but the largest a region of its own when a concave crease bounds it (mean crease capacity "
         "of its boundary below sub_part_crease) and it stands out (boundary shorter than sub_part_width × "
         "√(its area)): the small parts — legs, arms, a head — that come after the automatic K stops.  Needs "
-        "the refinement's normals, so it is skipped when the shell encloses nothing and open_shell = "
-        "'skip'.  See docs/method.md §7.",
+        "the refinement's normals, so it is skipped when the shell encloses nothing and open_shell is "
+        "'skip' (or 'auto' decides so).  See docs/method.md §7.",
     )
     sub_part_crease: float = Field(
         0.3, gt=0, le=1,
@@ -409,7 +409,7 @@ class SegmentationParams(_Model):
         "one with the most concave boundary (lowest mean crease capacity) first, measured again after each "
         "one added; K equal to the automatic "
         "count gives the automatic result, and every K is a coarsening or a refinement of it.  Where there "
-        "are no creases to rank by (the shell encloses nothing and open_shell = 'skip') or the deeper "
+        "are no creases to rank by (the shell encloses nothing and open_shell is 'skip' or 'auto' decides so) or the deeper "
         "partition has fewer than K regions, more regions come from the hierarchy instead.  "
         "'hierarchy': the greedy hierarchy's own partition at K, brought to K by the same merges.  See "
         "docs/method.md §6.",

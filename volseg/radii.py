@@ -118,7 +118,7 @@ def surface_scatter(points: np.ndarray, neighbours: int = 16) -> float:
     included) has eigenvalues λ0 ≤ λ1 ≤ λ2; on a surface λ0 is the spread across
     it and λ1 the spread along it.  The result is the median over the points of
     √(λ0 / λ1): 0 for points on a plane, small for a clean sample of a smooth
-    surface (curvature and uneven vertices give 0.0–0.45 on 36 of the 38 PSB meshes;
+    surface (curvature and uneven vertices give 0.00–0.44 on 36 of the 38 PSB meshes;
     the Octopuses' clustered vertices 0.71 and 0.80), about 0.75 for points scattered
     in a ball.  Gaussian noise of half a point
     spacing across the surface gives about 0.5, of one spacing 0.6–0.8 (the PSB
