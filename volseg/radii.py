@@ -36,6 +36,9 @@ log = logging.getLogger(__name__)
 _LOCAL_SCALE_NEIGHBOURS = 6
 #: Points whose neighbourhood covariances :func:`surface_scatter` takes at a time (bounded memory).
 _SCATTER_CHUNK = 65536
+#: Points :func:`surface_scatter` takes its median over on a larger cloud (bounded time; the
+#: median of 20,000 is within about 0.005 of the whole cloud's).
+_SCATTER_SAMPLE = 20000
 
 
 def delaunay_edges(points: np.ndarray) -> np.ndarray:
@@ -123,7 +126,10 @@ def surface_scatter(points: np.ndarray, neighbours: int = 16) -> float:
     in a ball.  Gaussian noise of half a point
     spacing across the surface gives about 0.5, of one spacing 0.6–0.8 (the PSB
     meshes with 0.5 % and 1 % of their diagonal).  It is scale-free and does not
-    depend on the order of the points.
+    depend on the order of the points.  On clouds of more than 20,000 points the
+    median is taken over 20,000 of them, evenly spaced in lexicographic order (the
+    neighbourhoods are still the whole cloud's), so the cost stays at about a
+    k-d tree of the cloud.
 
     Used by ``open_shell='auto'`` (:class:`~volseg.params.SegmentationParams`): where
     the shell encloses nothing, scattered points mean thin walls the noisy shell
@@ -145,9 +151,14 @@ def surface_scatter(points: np.ndarray, neighbours: int = 16) -> float:
     k = min(int(neighbours), n)
     if k < 3:
         return 0.0
-    _, idx = cKDTree(points).query(points, k=k)
-    scatter = np.empty(n)
-    for start in range(0, n, _SCATTER_CHUNK):
+    queries = points
+    if n > _SCATTER_SAMPLE:  # lexicographic order: the same points whatever order they come in
+        order = np.lexsort(points.T[::-1])
+        queries = points[order[np.linspace(0, n - 1, _SCATTER_SAMPLE).round().astype(np.int64)]]
+    _, idx = cKDTree(points).query(queries, k=k)
+    m = queries.shape[0]
+    scatter = np.empty(m)
+    for start in range(0, m, _SCATTER_CHUNK):
         block = points[idx[start:start + _SCATTER_CHUNK]]  # (chunk, k, 3)
         block = block - block.mean(axis=1, keepdims=True)
         lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", block, block))

@@ -83,6 +83,18 @@ def test_surface_scatter_is_scale_free_and_grows_with_the_noise(monkeypatch):
     assert surface_scatter(small) == pytest.approx(direct, rel=1e-9)
 
 
+def test_surface_scatter_of_a_large_cloud_is_the_median_of_a_sample(monkeypatch):
+    """Above 20,000 points the median is over 20,000 of them, picked in lexicographic order: the same
+    value for any order of the points, and within 0.01 of the median over every point."""
+    rng = np.random.default_rng(2)
+    sphere = shapes.fibonacci_sphere(60000)
+    noisy = sphere + rng.normal(0.0, 0.5 * np.sqrt(4 * np.pi / 60000), sphere.shape)
+    sampled = surface_scatter(noisy)
+    assert surface_scatter(noisy[rng.permutation(len(noisy))]) == sampled
+    monkeypatch.setattr(radii_module, "_SCATTER_SAMPLE", 10**9)
+    assert abs(surface_scatter(noisy) - sampled) < 0.01 and 0.2 < sampled < 0.5
+
+
 def test_density_matches_direct_gaussian_sum(sphere_points):
     r = delaunay_radii(sphere_points)
     b, grid, phi = density_grid(sphere_points, r)
