@@ -177,6 +177,31 @@ def noisy_points(points: np.ndarray, fraction: float, seed: int = 0) -> np.ndarr
     return pts + rng.standard_normal(pts.shape) * (fraction * diagonal)
 
 
+def rotated_points(points: np.ndarray, seed: int | None) -> np.ndarray:
+    """``points`` turned about their centroid by a uniformly random proper rotation (``seed``; None: unchanged).
+
+    The rotation is :meth:`scipy.spatial.transform.Rotation.random` for ``seed``, so a seed always
+    gives the same rotation.  The benchmark's meshes come in their canonical, mostly upright poses,
+    axis-parallel to the grid; turning them measures how much a result owes to that pose
+    (docs/evaluation.md, "How much the averages owe to the models' pose").
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if seed is None:
+        return pts
+    from scipy.spatial.transform import Rotation
+
+    centre = pts.mean(axis=0)
+    return (pts - centre) @ Rotation.random(random_state=int(seed)).as_matrix().T + centre
+
+
+def benchmark_points(model: "BenchmarkModel", config: "BenchmarkConfig") -> np.ndarray:
+    """The point cloud a benchmark run gives the pipeline for ``model``: its mesh vertices with the noise of
+    ``config`` (seed ``config.seed`` + model id), then turned by its rotation (seed ``config.rotation`` +
+    model id) when one is set."""
+    points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
+    return rotated_points(points, None if config.rotation is None else config.rotation + int(model.model_id))
+
+
 # ----------------------------------------------------------------------------- cache
 
 
@@ -285,6 +310,9 @@ class BenchmarkConfig:
         the bounding-box diagonal (0 = none).
     seed : int
         Noise seed; model ``m`` uses ``seed + int(m)``.
+    rotation : int or None
+        When set, every model is turned by a random rotation before the pipeline (seed
+        ``rotation + int(m)``, :func:`rotated_points`); None keeps the models' own pose.
     inner_unknowns_fallback : bool
         When the eigen stage fails, try again at the same grid with the unknowns of the
         nodes of Ω only (see :func:`_eigen_inner_unknowns`).
@@ -300,6 +328,7 @@ class BenchmarkConfig:
     protocols: tuple = PROTOCOLS
     noise: float = 0.0
     seed: int = 0
+    rotation: int | None = None
     inner_unknowns_fallback: bool = True
     fallback_spacing_factors: tuple = (0.85, 1.2)
 
@@ -308,6 +337,7 @@ class BenchmarkConfig:
             "method": self.eigen.method,
             "noise": self.noise,
             "seed": self.seed,
+            "rotation": self.rotation,
             "protocols": list(self.protocols),
             "density": self.density.model_dump(mode="json"),
             "grid": self.grid.model_dump(mode="json"),
@@ -452,7 +482,7 @@ def evaluate_model(
 
     cache = cache if cache is not None else StageCache(None)
     t0 = time.perf_counter()
-    points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
+    points = benchmark_points(model, config)
     dens, eig, info = _stages(points, config, cache)
     t1 = time.perf_counter()
     counts = model.human_segment_counts
@@ -672,7 +702,8 @@ def format_table(rows: Sequence[tuple[str, dict]], categories: dict | None = Non
 def _result_rows(result: dict) -> list[tuple[str, dict]]:
     method = result["config"]["method"]
     noise = result["config"]["noise"]
-    suffix = f", noise {100 * noise:g} %" if noise else ""
+    rotation = result["config"].get("rotation")
+    suffix = (f", noise {100 * noise:g} %" if noise else "") + (f", rotated (seed {rotation})" if rotation is not None else "")
     rows = []
     for proto, entry in result["summary"].items():
         extra = ""
@@ -905,7 +936,7 @@ def render_model(
     """Segment one benchmark model with ``regions='auto'`` and draw it with the first eigenfunctions."""
     from .segment import segment_eigenfunctions
 
-    points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
+    points = benchmark_points(model, config)
     dens, eig, _ = _stages(points, config, cache)
     seg = segment_eigenfunctions(dens, eig, config.segmentation.model_copy(update={"regions": "auto"}))
     m = score_point_labels(MeshMetricsContext(model.mesh), model.mesh, seg.labels, model.human)
@@ -934,7 +965,9 @@ def _short_name(result: dict, path: str) -> str:
     if "method" not in config:
         return Path(path).stem
     noise = config.get("noise") or 0.0
-    return config["method"] + (f" {100 * noise:g} % noise" if noise else "")
+    rotation = config.get("rotation")
+    return (config["method"] + (f" {100 * noise:g} % noise" if noise else "")
+            + (f" rotated {rotation}" if rotation is not None else ""))
 
 
 def cmd_evaluate(a) -> int:
@@ -976,6 +1009,7 @@ def cmd_evaluate(a) -> int:
             protocols=tuple(a.protocol) if a.protocol else PROTOCOLS,
             noise=a.noise / 100.0,
             seed=a.seed,
+            rotation=a.rotate,
         )
     except ValueError as exc:
         print(f"volseg evaluate: error: {exc}", file=sys.stderr)
@@ -1039,6 +1073,9 @@ def register(sub) -> None:
                         "repeat for both (default both)")
     p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise, per cent of the bounding-box diagonal")
     p.add_argument("--seed", type=int, default=0, help="noise seed (model m uses seed + m)")
+    p.add_argument("--rotate", type=int, default=None, metavar="SEED",
+                   help="turn every model by a random rotation first (model m: seed SEED + m), to measure what the "
+                        "results owe to the models' canonical pose (default: their own pose)")
     p.add_argument("--spacing-factor", type=float, default=BENCHMARK_SPACING_FACTOR,
                    help="grid spacing = this × mean point radius (other grids are tried if the eigen stage fails)")
     p.add_argument("--k", type=int, default=BENCHMARK_K, help="eigenpairs, λ0 included")

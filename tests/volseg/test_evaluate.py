@@ -266,6 +266,36 @@ def test_noise_is_deterministic_and_scaled():
     assert noisy_points(pts, 0.0) is not None and np.array_equal(noisy_points(pts, 0.0), pts)
 
 
+def test_rotation_is_a_seeded_rigid_turn_about_the_centroid():
+    from scipy.spatial.distance import pdist
+
+    from volseg.evaluate import rotated_points
+
+    pts = shapes.balls_in_a_row(n=600, count=3)
+    a, b = rotated_points(pts, 7), rotated_points(pts, 7)
+    assert np.array_equal(a, b) and not np.allclose(a, rotated_points(pts, 8))
+    assert np.array_equal(rotated_points(pts, None), pts)
+    # rigid: every distance and the centroid kept, and the map a proper rotation (no mirror), not the identity
+    assert np.allclose(pdist(a), pdist(pts)) and np.allclose(a.mean(axis=0), pts.mean(axis=0))
+    centred = pts - pts.mean(axis=0)
+    turn, *_ = np.linalg.lstsq(centred, a - a.mean(axis=0), rcond=None)
+    assert np.allclose(turn.T @ turn, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(turn), 1.0)
+    assert np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))) > 1.0
+
+
+def test_benchmark_points_add_the_noise_then_turn_per_model():
+    from volseg.evaluate import BenchmarkConfig, benchmark_points, load_models, noisy_points, rotated_points
+
+    model = load_models(shared_path("psb"), ["52"])[0]
+    plain = benchmark_points(model, BenchmarkConfig())
+    assert np.array_equal(plain, model.mesh.vertices)
+    noisy = benchmark_points(model, BenchmarkConfig(noise=0.01, seed=3))
+    assert np.array_equal(noisy, noisy_points(model.mesh.vertices, 0.01, 3 + 52))
+    turned = benchmark_points(model, BenchmarkConfig(noise=0.01, seed=3, rotation=5))
+    assert np.allclose(turned, rotated_points(noisy, 5 + 52))
+    assert BenchmarkConfig(rotation=5).to_dict()["rotation"] == 5 and BenchmarkConfig().to_dict()["rotation"] is None
+
+
 def _human_reference(model_id: str) -> dict:
     path = shared_path("psb", "reference_metrics", "summary_by_model.csv")
     with open(path, newline="") as fh:
@@ -348,6 +378,28 @@ def test_evaluate_command_line(glasses_and_hand, tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["summary"]["auto"]["all"]["RI_error"] == pytest.approx(first["models"][0]["auto"]["metrics"]["RI_error"])
     assert doc["config"]["method"] == "volumetric" and doc["models"][0]["eigen"]["cached"]
+
+
+def test_evaluate_rotate_turns_the_models_and_scores_the_same_vertices(glasses_and_hand, tmp_path, capsys):
+    """--rotate: other points for the stages (another cache key), the labels still on the mesh's own vertices
+    (a rotated Glasses 52 scores like the upright one, far better than the trivial segmentations)."""
+    from volseg.cli import main
+
+    psb, cache, first = glasses_and_hand
+    out = tmp_path / "rotated.json"
+    code = main(["evaluate", "--psb", str(psb), "--models", "52", "--protocol", "auto", "--rotate", "3",
+                 "--cache-dir", str(cache), "-o", str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| volseg volumetric, auto, rotated (seed 3)" in printed
+    result = json.loads(out.read_text())
+    assert result["config"]["rotation"] == 3
+    rec, upright = result["models"][0], first["models"][0]
+    assert rec["eigen"]["key"] != upright["eigen"]["key"]
+    ref = _human_reference("52")
+    m = rec["auto"]["metrics"]
+    assert m["RI_error"] < 0.3 and m["RI_error"] < float(ref["none"]["RI_error"]) and m["RI_error"] < float(ref["every"]["RI_error"])
+    assert abs(m["RI_error"] - upright["auto"]["metrics"]["RI_error"]) < 0.15
 
 
 def test_evaluate_takes_the_segment_commands_options(glasses_and_hand, tmp_path):
