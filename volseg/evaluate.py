@@ -332,6 +332,11 @@ class BenchmarkConfig:
     inner_unknowns_fallback: bool = True
     fallback_spacing_factors: tuple = (0.85, 1.2)
 
+    def __post_init__(self):
+        # numpy's and scipy's generators take no negative seed: refused here, before any model fails on it
+        if self.seed < 0 or (self.rotation is not None and self.rotation < 0):
+            raise ValueError(f"the noise seed and the rotation seed must be >= 0 (got {self.seed}, {self.rotation})")
+
     def to_dict(self) -> dict:
         return {
             "method": self.eigen.method,

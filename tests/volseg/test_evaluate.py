@@ -296,6 +296,22 @@ def test_benchmark_points_add_the_noise_then_turn_per_model():
     assert BenchmarkConfig(rotation=5).to_dict()["rotation"] == 5 and BenchmarkConfig().to_dict()["rotation"] is None
 
 
+def test_negative_seeds_are_refused_before_any_model_runs(tmp_path, capsys):
+    from volseg.cli import main
+    from volseg.evaluate import BenchmarkConfig
+
+    for bad in ({"rotation": -1}, {"seed": -3}):
+        with pytest.raises(ValueError, match="must be >= 0"):
+            BenchmarkConfig(**bad)
+    assert BenchmarkConfig(seed=0, rotation=0).rotation == 0
+    psb = tmp_path / "psb"
+    psb.mkdir()
+    (psb / "models.csv").write_text("model_id,category\n")
+    for flag in (["--rotate", "-1"], ["--seed", "-3"]):
+        assert main(["evaluate", "--psb", str(psb), *flag]) == 2
+        assert "must be >= 0" in capsys.readouterr().err
+
+
 def _human_reference(model_id: str) -> dict:
     path = shared_path("psb", "reference_metrics", "summary_by_model.csv")
     with open(path, newline="") as fh:
