@@ -161,16 +161,19 @@ def test_a_stage_that_keeps_crashing_fails_after_bounded_attempts(tmp_path, brok
     try:
         svc = _services(w.env)
         # the finer grid keeps each eigensolve attempt running for seconds, so that the kill always
-        # lands before the attempt could finish between two polls (it once did, on a loaded machine)
+        # lands before the attempt could finish between two polls.  An attempt counts as computing
+        # for as long as it runs past "starting": its progress reports ("assembly", "eigensolve",
+        # "factorised") replace the message "computing" within milliseconds, and waiting for that one
+        # word let a loaded machine miss a whole attempt, which then finished the job
         rec = _submit(svc, seed=503, spec=dict(SLOW_SPEC, grid={"spacing_factor": 0.7}))
         kills = 0
         deadline = time.monotonic() + 240
+        computing = _computing("eigensolve")
         while time.monotonic() < deadline:
             rec = svc.jobs.get(rec.id)
             if rec.terminal:
                 break
-            st = rec.stages["eigensolve"]
-            if st.status == "running" and st.message == "computing":
+            if computing(rec):
                 pid = _stage_pid(svc, rec.id, "eigensolve")
                 try:
                     os.kill(pid, signal.SIGKILL)
