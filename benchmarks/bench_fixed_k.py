@@ -30,33 +30,60 @@ from volseg.segment import segment_eigenfunctions_many
 METRICS = ("CD", "HD", "HD_Rm", "HD_Rf", "RI_error", "GCE_facecount", "LCE_facecount")
 
 
-def _one(task) -> dict:
-    psb, model_id, cache_dir, ks = task
+# -- shared by the PSB benchmarks that import from here (bench_merge_oracle, bench_noise_floor)
+
+
+def psb_parser(doc: str) -> argparse.ArgumentParser:
+    """A parser with the options every per-model PSB benchmark takes: ``--psb``, ``--cache-dir``, ``--jobs``."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--psb", default=str(_default_psb_dir()))
+    ap.add_argument("--cache-dir", default=str(default_cache_dir()), help="the stage cache of volseg evaluate")
+    ap.add_argument("--jobs", type=int, default=2)
+    return ap
+
+
+def map_models(one, a: argparse.Namespace, *extra) -> tuple[list[str], list]:
+    """The model ids of ``a.psb`` and ``one((psb, model_id, cache_dir, *extra))`` for each, ``a.jobs`` at a time."""
+    ids = [m.model_id for m in load_models(a.psb)]
+    with Pool(a.jobs) as pool:
+        return ids, pool.map(one, [(a.psb, mid, a.cache_dir, *extra) for mid in ids])
+
+
+def model_stages(psb: str, model_id: str, cache_dir: str):
+    """One model's cached stages with the harness's defaults, and its scoring context.
+
+    Returns ``(model, config, dens, eig, context, humans)``: ``humans`` are the model's human
+    segmentations prepared for :func:`volseg.evaluate.score_point_labels`.
+    """
     model = load_models(psb, [model_id])[0]
     config = BenchmarkConfig()
     dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(cache_dir))
-    params = config.segmentation.model_copy(update={"algorithm": "recursive"})
-    results = segment_eigenfunctions_many(dens, eig, params, ks)
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
-    return {str(k): score_point_labels(context, model.mesh, r.labels, humans) for k, r in zip(ks, results)}
+    return model, config, dens, eig, context, humans
 
 
 def _mean(values) -> float:
     return float(np.nanmean([np.nan if v is None else v for v in values]))
 
 
+# -- this benchmark
+
+
+def _one(task) -> dict:
+    psb, model_id, cache_dir, ks = task
+    model, config, dens, eig, context, humans = model_stages(psb, model_id, cache_dir)
+    params = config.segmentation.model_copy(update={"algorithm": "recursive"})
+    results = segment_eigenfunctions_many(dens, eig, params, ks)
+    return {str(k): score_point_labels(context, model.mesh, r.labels, humans) for k, r in zip(ks, results)}
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--psb", default=str(_default_psb_dir()))
-    ap.add_argument("--cache-dir", default=str(default_cache_dir()), help="the stage cache of volseg evaluate")
-    ap.add_argument("--jobs", type=int, default=2)
+    ap = psb_parser(__doc__)
     ap.add_argument("--k", type=int, nargs="+", default=[2, 3, 4, 5, 6, 8, 10])
     a = ap.parse_args()
     ks = [*a.k, "auto"]
-    ids = [m.model_id for m in load_models(a.psb)]
-    with Pool(a.jobs) as pool:
-        results = pool.map(_one, [(a.psb, mid, a.cache_dir, ks) for mid in ids])
+    _, results = map_models(_one, a, ks)
     print(f"{len(results)} models")
     print("| K | CD | HD | HD Rm | HD Rf | 1−RI | GCE | LCE |")
     print("|---|---|---|---|---|---|---|---|")

@@ -19,23 +19,12 @@ missing.  The figures are in docs/evaluation.md.
 
 from __future__ import annotations
 
-import argparse
 import json
-from multiprocessing import Pool
 
 import numpy as np
-from bench_fixed_k import METRICS, _mean  # this script's folder is on sys.path when it runs
+from bench_fixed_k import METRICS, _mean, map_models, model_stages, psb_parser  # this script's folder is on sys.path
 
-from volseg.evaluate import (
-    BenchmarkConfig,
-    StageCache,
-    _default_psb_dir,
-    _stages,
-    default_cache_dir,
-    load_models,
-    score_point_labels,
-)
-from volseg.metrics import MeshMetricsContext
+from volseg.evaluate import score_point_labels
 from volseg.segment import _StageContext, segment_eigenfunctions_many
 
 OBJECTIVE = ("RI_error", "HD")
@@ -71,15 +60,11 @@ def _oracle_merges(context, humans, mesh, point_labels, node_labels, graph) -> t
 
 def _one(task) -> dict:
     psb, model_id, cache_dir, over_threshold, over_max = task
-    model = load_models(psb, [model_id])[0]
-    config = BenchmarkConfig()
-    dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(cache_dir))
+    model, config, dens, eig, context, humans = model_stages(psb, model_id, cache_dir)
     auto = config.segmentation.model_copy(update={"regions": "auto"})
     # the raw hierarchy, without the part merge and the sub-parts: the oracle gets every boundary the splits made
     over = auto.model_copy(update={"split_threshold": over_threshold, "max_regions": over_max, "part_merge": False,
                                    "sub_parts": False})
-    context = MeshMetricsContext(model.mesh)
-    humans = [context.prepare(h) for h in model.human]
     ctx = _StageContext(dens, eig)  # Ω's grid graph and the map from the eigen stage's node order to it
     out = {}
     for name, params in (("auto", auto), ("over", over)):
@@ -93,17 +78,12 @@ def _one(task) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--psb", default=str(_default_psb_dir()))
-    ap.add_argument("--cache-dir", default=str(default_cache_dir()), help="the stage cache of volseg evaluate")
-    ap.add_argument("--jobs", type=int, default=2)
+    ap = psb_parser(__doc__)
     ap.add_argument("--over-threshold", type=float, default=0.01, help="split_threshold of the over-split start")
     ap.add_argument("--over-max-regions", type=int, default=20, help="max_regions of the over-split start")
     ap.add_argument("-o", "--output", help="also write the per-model figures to this JSON file")
     a = ap.parse_args()
-    ids = [m.model_id for m in load_models(a.psb)]
-    with Pool(a.jobs) as pool:
-        results = pool.map(_one, [(a.psb, mid, a.cache_dir, a.over_threshold, a.over_max_regions) for mid in ids])
+    ids, results = map_models(_one, a, a.over_threshold, a.over_max_regions)
     rows = {
         "auto": "automatic K (the defaults)",
         "auto+oracle": "automatic K, then oracle merges",

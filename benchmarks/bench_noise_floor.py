@@ -19,25 +19,13 @@ the rows compare with its ``--noise P --seed S`` runs.
 
 from __future__ import annotations
 
-import argparse
 import json
-from multiprocessing import Pool
 
 import numpy as np
-from bench_fixed_k import METRICS, _mean  # this script's folder is on sys.path when it runs
+from bench_fixed_k import METRICS, _mean, map_models, model_stages, psb_parser  # this script's folder is on sys.path
 from scipy.spatial import cKDTree
 
-from volseg.evaluate import (
-    BenchmarkConfig,
-    StageCache,
-    _default_psb_dir,
-    _stages,
-    default_cache_dir,
-    load_models,
-    noisy_points,
-    score_point_labels,
-)
-from volseg.metrics import MeshMetricsContext
+from volseg.evaluate import noisy_points, score_point_labels
 from volseg.segment import segment_eigenfunctions_many
 
 
@@ -49,14 +37,10 @@ def clean_partition_at(clean_points: np.ndarray, clean_labels: np.ndarray, point
 
 def _one(task) -> dict:
     psb, model_id, cache_dir, noises, seed = task
-    model = load_models(psb, [model_id])[0]
-    config = BenchmarkConfig()
+    model, config, dens, eig, context, humans = model_stages(psb, model_id, cache_dir)
     vertices = model.mesh.vertices
-    dens, eig, _ = _stages(vertices, config, StageCache(cache_dir))
     params = config.segmentation.model_copy(update={"regions": "auto"})
     labels = np.asarray(segment_eigenfunctions_many(dens, eig, params, ["auto"])[0].labels)
-    context = MeshMetricsContext(model.mesh)
-    humans = [context.prepare(h) for h in model.human]
     out = {"clean": score_point_labels(context, model.mesh, labels, humans)}
     for p in noises:
         moved = noisy_points(vertices, p / 100.0, seed + int(model_id))
@@ -67,10 +51,7 @@ def _one(task) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--psb", default=str(_default_psb_dir()))
-    ap.add_argument("--cache-dir", default=str(default_cache_dir()), help="the stage cache of volseg evaluate")
-    ap.add_argument("--jobs", type=int, default=2)
+    ap = psb_parser(__doc__)
     ap.add_argument("--noise", type=float, nargs="+", default=[1.0, 0.5],
                     help="noise levels, per cent of the bounding-box diagonal (as volseg evaluate --noise)")
     ap.add_argument("--seed", type=int, default=0, help="noise seed (model m uses seed + m, as volseg evaluate)")
@@ -78,9 +59,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.seed < 0 or any(p < 0 for p in a.noise):
         ap.error("the noise levels and the seed must be >= 0")
-    ids = [m.model_id for m in load_models(a.psb)]
-    with Pool(a.jobs) as pool:
-        results = pool.map(_one, [(a.psb, mid, a.cache_dir, a.noise, a.seed) for mid in ids])
+    ids, results = map_models(_one, a, a.noise, a.seed)
     if a.output:
         with open(a.output, "w") as f:
             json.dump([dict(r, model_id=mid) for mid, r in zip(ids, results)], f, indent=1)
