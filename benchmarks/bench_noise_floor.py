@@ -13,8 +13,8 @@ nearest to it (the clean run's partition of space, read at the noisy positions, 
 decisions the noise did not move would label them), and scores those labels like ``volseg
 evaluate`` does.  The change of this row from the clean one is the part of the noisy run's change
 that no method could avoid; the rest is decisions the noise moved (docs/evaluation.md, "Which
-stage the noise reaches").  The noise is ``volseg evaluate``'s own (seed ``--seed`` + model id), so
-the rows compare with its ``--noise P --seed S`` runs.
+stage the noise reaches").  The noisy cloud is ``volseg evaluate``'s own (:func:`volseg.evaluate.benchmark_points`,
+seed ``--seed`` + model id), so the rows compare with its ``--noise P --seed S`` runs.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from bench_fixed_k import METRICS, _mean, map_models, model_stages, psb_parser  # this script's folder is on sys.path
 from scipy.spatial import cKDTree
 
-from volseg.evaluate import noisy_points, score_point_labels
+from volseg.evaluate import BenchmarkConfig, benchmark_points, score_point_labels
 from volseg.segment import segment_eigenfunctions_many
 
 
@@ -43,7 +43,7 @@ def _one(task) -> dict:
     labels = np.asarray(segment_eigenfunctions_many(dens, eig, params, ["auto"])[0].labels)
     out = {"clean": score_point_labels(context, model.mesh, labels, humans)}
     for p in noises:
-        moved = noisy_points(vertices, p / 100.0, seed + int(model_id))
+        moved = benchmark_points(model, BenchmarkConfig(noise=p / 100.0, seed=seed))  # volseg evaluate's own cloud
         floor = clean_partition_at(vertices, labels, moved)
         out[f"{p:g}"] = dict(score_point_labels(context, model.mesh, floor, humans),
                              changed=float(np.mean(floor != labels)))
