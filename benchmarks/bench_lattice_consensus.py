@@ -1,12 +1,14 @@
 """How much do the automatic partitions owe to the lattice, and does a consensus of several lattices help?
 
     python benchmarks/bench_lattice_consensus.py --cache-dir ~/.cache/volseg/evaluate [--jobs 2]
-        [--noise 1] [--seed 0] [--rotations 1 2 3 4] [--spacing-factors 0.85 1.2] [-o per_model.json]
+        [--noise 1] [--seed 0] [--rotations 1 2 3 4] [--spacing-factors 0.85 1.2] [--no-own-pose]
+        [--method surface] [-o per_model.json]
 
 Each model is segmented (the defaults, the ``auto`` protocol) on several grids: the harness's own
 (the model's pose, spacing 1.0 × the mean point radius), the same pose on the grids
 ``--spacing-factors`` × r̄, and the model turned by ``volseg evaluate --rotate S``'s rotations
-``--rotations`` (spacing 1.0).  The members see the same points (``--noise`` and ``--seed`` as
+``--rotations`` (spacing 1.0); ``--no-own-pose`` leaves out the own pose's grids, so that all members
+are turned at random (what a scan in an arbitrary orientation gets).  The members see the same points (``--noise`` and ``--seed`` as
 ``volseg evaluate``'s), so their labels can be compared point by point:
 
 * ``spread``: the mean Rand index error between two members' partitions — how far the lattice
@@ -27,6 +29,7 @@ are in docs/evaluation.md ("A consensus of several lattices").
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 from bench_fixed_k import METRICS, _mean, map_models, psb_parser  # this script's folder is on sys.path
@@ -72,14 +75,14 @@ def vote(partitions: list[np.ndarray], reference: np.ndarray) -> np.ndarray:
     return votes.argmax(axis=1)
 
 
-def _members(rotations, spacing_factors) -> list[tuple[str, int | None, float]]:
-    return ([("own pose, spacing 1.0", None, 1.0)]
-            + [(f"own pose, spacing {f:g}", None, float(f)) for f in spacing_factors]
-            + [(f"--rotate {s}", int(s), 1.0) for s in rotations])
+def _members(rotations, spacing_factors, own_pose: bool = True) -> list[tuple[str, int | None, float]]:
+    own = [("own pose, spacing 1.0", None, 1.0)] + [(f"own pose, spacing {f:g}", None, float(f))
+                                                     for f in spacing_factors]
+    return (own if own_pose else []) + [(f"--rotate {s}", int(s), 1.0) for s in rotations]
 
 
 def _one(task) -> dict:
-    psb, model_id, cache_dir, noise, seed, members = task
+    psb, model_id, cache_dir, noise, seed, members, method = task
     model = load_models(psb, [model_id])[0]
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
@@ -87,6 +90,7 @@ def _one(task) -> dict:
     for _, rotation, factor in members:
         config = BenchmarkConfig(noise=noise / 100.0, seed=seed, rotation=rotation,
                                  grid=GridParams(spacing_factor=factor))
+        config = replace(config, eigen=config.eigen.model_copy(update={"method": method}))
         dens, eig, _ = _stages(benchmark_points(model, config), config, StageCache(cache_dir))
         params = config.segmentation.model_copy(update={"regions": "auto"})
         partitions.append(np.asarray(segment_eigenfunctions_many(dens, eig, params, ["auto"])[0].labels))
@@ -110,17 +114,22 @@ def main() -> None:
     ap.add_argument("--rotations", type=int, nargs="*", default=[1, 2, 3, 4], help="rotation seeds of the turned members")
     ap.add_argument("--spacing-factors", type=float, nargs="*", default=[0.85, 1.2],
                     help="other grids of the own pose (× the mean point radius)")
+    ap.add_argument("--no-own-pose", action="store_true", help="only the turned members (--rotations)")
+    ap.add_argument("--method", choices=("volumetric", "surface"), default="volumetric",
+                    help="the eigenfunctions' method (as volseg evaluate --method)")
     ap.add_argument("-o", "--output", help="also write the per-model figures to this JSON file")
     a = ap.parse_args()
     if a.seed < 0 or a.noise < 0 or any(s < 0 for s in a.rotations) or any(f <= 0 for f in a.spacing_factors):
         ap.error("the noise, the seeds and the spacing factors must be >= 0 (spacing factors > 0)")
-    members = _members(a.rotations, a.spacing_factors)
-    ids, results = map_models(_one, a, a.noise, a.seed, members)
+    members = _members(a.rotations, a.spacing_factors, not a.no_own_pose)
+    if len(members) < 2:
+        ap.error("a consensus needs at least two members")
+    ids, results = map_models(_one, a, a.noise, a.seed, members, a.method)
     if a.output:
         with open(a.output, "w") as f:
             json.dump([dict(r, model_id=mid) for mid, r in zip(ids, results)], f, indent=1)
     noise = f", noise {a.noise:g} % (seed {a.seed})" if a.noise else ""
-    print(f"{len(results)} models, volumetric, auto{noise}; spread between two members' partitions "
+    print(f"{len(results)} models, {a.method}, auto{noise}; spread between two members' partitions "
           f"(mean 1−RI) {_mean(r['spread'] for r in results):.3f}")
     print("| labels | CD | HD | HD Rm | HD Rf | 1−RI | GCE | LCE |")
     print("|---|---|---|---|---|---|---|---|")
