@@ -7,9 +7,11 @@
 Each model is segmented (the defaults, the ``auto`` protocol) on several grids: the harness's own
 (the model's pose, spacing 1.0 × the mean point radius), the same pose on the grids
 ``--spacing-factors`` × r̄, and the model turned by ``volseg evaluate --rotate S``'s rotations
-``--rotations`` (spacing 1.0); ``--no-own-pose`` leaves out the own pose's grids, so that all members
-are turned at random (what a scan in an arbitrary orientation gets).  The members see the same points (``--noise`` and ``--seed`` as
-``volseg evaluate``'s), so their labels can be compared point by point:
+``--rotations`` (spacing 1.0); ``--no-own-pose`` leaves out the own pose's grids, so that all
+members are turned at random (what a scan in an arbitrary orientation gets), and ``--method
+surface`` segments the surface baseline's eigenfunctions instead.  The members see the same points
+(``--noise`` and ``--seed`` as ``volseg evaluate``'s), so their labels can be compared point by
+point:
 
 * ``spread``: the mean Rand index error between two members' partitions — how far the lattice
   alone moves the segmentation of one cloud;
