@@ -30,7 +30,8 @@ from volseg.segment import segment_eigenfunctions_many
 METRICS = ("CD", "HD", "HD_Rm", "HD_Rf", "RI_error", "GCE_facecount", "LCE_facecount")
 
 
-# -- shared by the PSB benchmarks that import from here (bench_merge_oracle, bench_noise_floor)
+# -- shared by the PSB benchmarks that import from here (bench_merge_oracle, bench_noise_floor,
+#    bench_lattice_consensus)
 
 
 def psb_parser(doc: str) -> argparse.ArgumentParser:
@@ -49,17 +50,22 @@ def map_models(one, a: argparse.Namespace, *extra) -> tuple[list[str], list]:
         return ids, pool.map(one, [(a.psb, mid, a.cache_dir, *extra) for mid in ids])
 
 
+def model_context(psb: str, model_id: str):
+    """One model and its scoring context: ``(model, context, humans)``, ``humans`` the model's human
+    segmentations prepared for :func:`volseg.evaluate.score_point_labels`."""
+    model = load_models(psb, [model_id])[0]
+    context = MeshMetricsContext(model.mesh)
+    return model, context, [context.prepare(h) for h in model.human]
+
+
 def model_stages(psb: str, model_id: str, cache_dir: str):
     """One model's cached stages with the harness's defaults, and its scoring context.
 
-    Returns ``(model, config, dens, eig, context, humans)``: ``humans`` are the model's human
-    segmentations prepared for :func:`volseg.evaluate.score_point_labels`.
+    Returns ``(model, config, dens, eig, context, humans)`` (see :func:`model_context`).
     """
-    model = load_models(psb, [model_id])[0]
+    model, context, humans = model_context(psb, model_id)
     config = BenchmarkConfig()
     dens, eig, _ = _stages(model.mesh.vertices, config, StageCache(cache_dir))
-    context = MeshMetricsContext(model.mesh)
-    humans = [context.prepare(h) for h in model.human]
     return model, config, dens, eig, context, humans
 
 

@@ -34,29 +34,17 @@ import json
 from dataclasses import replace
 
 import numpy as np
-from bench_fixed_k import METRICS, _mean, map_models, psb_parser  # this script's folder is on sys.path
+from bench_fixed_k import METRICS, _mean, map_models, model_context, psb_parser  # this script's folder is on sys.path
 
-from volseg.evaluate import BenchmarkConfig, StageCache, _stages, benchmark_points, load_models, score_point_labels
-from volseg.metrics import MeshMetricsContext
+from volseg.evaluate import BenchmarkConfig, StageCache, _stages, benchmark_points, score_point_labels
+from volseg.metrics import rand_index_error
 from volseg.params import GridParams
 from volseg.segment import coherent_parts, knn_graph, segment_eigenfunctions_many
 
 
-def rand_index_error(a: np.ndarray, b: np.ndarray) -> float:
-    """1 − Rand index of two labellings of the same points (share of point pairs they disagree on)."""
-    _, ai = np.unique(a, return_inverse=True)
-    _, bi = np.unique(b, return_inverse=True)
-    table = np.zeros((ai.max() + 1, bi.max() + 1))
-    np.add.at(table, (ai, bi), 1)
-    pairs = lambda counts: float((counts * (counts - 1) / 2).sum())  # noqa: E731
-    n = a.size
-    total = n * (n - 1) / 2
-    agree = total - pairs(table.sum(1)) - pairs(table.sum(0)) + 2 * pairs(table)
-    return 1.0 - agree / total
-
-
 def medoid(partitions: list[np.ndarray]) -> tuple[int, np.ndarray]:
-    """Index of the partition with the least Rand index error summed over the others, and the distances."""
+    """Index of the partition with the least Rand index error (:func:`volseg.metrics.rand_index_error`)
+    summed over the others, and the distances."""
     dist = np.array([[rand_index_error(a, b) for b in partitions] for a in partitions])
     return int(dist.sum(axis=1).argmin()), dist
 
@@ -85,9 +73,7 @@ def _members(rotations, spacing_factors, own_pose: bool = True) -> list[tuple[st
 
 def _one(task) -> dict:
     psb, model_id, cache_dir, noise, seed, members, method = task
-    model = load_models(psb, [model_id])[0]
-    context = MeshMetricsContext(model.mesh)
-    humans = [context.prepare(h) for h in model.human]
+    model, context, humans = model_context(psb, model_id)
     partitions = []
     for _, rotation, factor in members:
         config = BenchmarkConfig(noise=noise / 100.0, seed=seed, rotation=rotation,
@@ -105,7 +91,7 @@ def _one(task) -> dict:
         "members": [score_point_labels(context, model.mesh, p, humans) for p in partitions],
         "medoid": dict(score_point_labels(context, model.mesh, partitions[centre], humans), member=centre),
         "vote": score_point_labels(context, model.mesh, voted, humans),
-        "spread": float(dist.sum() / (m * (m - 1))) if m > 1 else 0.0,
+        "spread": float(dist.sum() / (m * (m - 1))),  # main() refuses fewer than two members
     }
 
 
