@@ -20,12 +20,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+from volseg.cli_core import at_least_one
+
 log = logging.getLogger("volseg.serve")
 
 _ROOT = Path(__file__).resolve().parents[1]  # the directory holding service/, worker/, volseg/
 
 
 def _settings(args: argparse.Namespace, **extra):
+    from pydantic import ValidationError
+
     from .settings import Settings
 
     overrides = {}
@@ -34,7 +38,25 @@ def _settings(args: argparse.Namespace, **extra):
         if v is not None:
             overrides[name] = v
     overrides.update(extra)
-    return Settings(**overrides)
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:  # an option or a VOLSEG_* variable out of range: a message, no traceback
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors())
+        sys.stderr.write(f"volseg: error: invalid settings (options or VOLSEG_* variables): {problems}\n")
+        raise SystemExit(2) from None
+
+
+def _without_password(url: str) -> str:
+    """``url`` with the password of its user part hidden, for messages."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    user = f"{parts.username}:***" if parts.username else ":***"
+    host = parts.hostname or ""
+    netloc = f"{user}@{host}" + (f":{parts.port}" if parts.port else "")
+    return urlunsplit(parts._replace(netloc=netloc))
 
 
 def _child_env(settings, url: str) -> dict:
@@ -193,15 +215,23 @@ def cmd_gc(args: argparse.Namespace) -> int:
                 f"volseg gc: no Redis (VOLSEG_REDIS_URL is unset and no embedded Redis answers on {emb.socket})\n"
             )
             return 1
-    r = redis_client(broker_url(settings))
-    report = collect(
-        ArtifactStore(settings.store_path),
-        JobStore(r, settings.key_prefix, settings.job_ttl),
-        r,
-        settings,
-        dry_run=args.dry_run,
-        now=time.time() + args.ahead if args.ahead else None,
-    )
+    import redis
+
+    url = broker_url(settings)
+    r = redis_client(url)
+    try:
+        report = collect(
+            ArtifactStore(settings.store_path),
+            JobStore(r, settings.key_prefix, settings.job_ttl),
+            r,
+            settings,
+            dry_run=args.dry_run,
+            now=time.time() + args.ahead if args.ahead else None,
+        )
+    except (redis.ConnectionError, redis.TimeoutError) as exc:
+        where = _without_password(settings.redis_url) if settings.redis_url else "the embedded Redis"
+        sys.stderr.write(f"volseg gc: error: cannot reach Redis at {where}: {exc}\n")
+        return 1
     if args.json:
         sys.stdout.write(json.dumps(report.as_dict(), indent=2) + "\n")
     else:
@@ -240,7 +270,8 @@ def register(subparsers) -> None:
     p.add_argument("--store", help="artifact store directory (VOLSEG_STORE, default ./var/store)")
     p.add_argument("--redis-url", dest="redis_url", help="Redis URL (VOLSEG_REDIS_URL; default: embedded)")
     p.add_argument("--no-worker", action="store_true", help="run the API alone")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="worker processes (stages run in parallel)")
+    p.add_argument("--workers", type=at_least_one, default=1, metavar="N",
+                   help="worker processes (stages run in parallel)")
     p.add_argument(
         "--shutdown-grace",
         type=float,
@@ -256,7 +287,8 @@ def register(subparsers) -> None:
         description="Run a Celery worker for the stage queues (density, eigensolve, segmentation).",
     )
     w.add_argument("--queues", help="comma-separated queues to consume (VOLSEG_QUEUES, default all three)")
-    w.add_argument("--concurrency", type=int, metavar="N", help="processes (VOLSEG_WORKER_CONCURRENCY, default 1)")
+    w.add_argument("--concurrency", type=at_least_one, metavar="N",
+                   help="processes (VOLSEG_WORKER_CONCURRENCY, default 1)")
     w.add_argument("--hostname", help="Celery node name (default volseg-<pid>@%%h; %%h = host name)")
     w.add_argument("--store", help="artifact store directory (VOLSEG_STORE)")
     w.add_argument("--redis-url", dest="redis_url", help="Redis URL (VOLSEG_REDIS_URL; default: embedded)")

@@ -98,7 +98,7 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
         g.add_argument("--regions", type=_regions_arg, default=s.regions,
                        help="number of regions: an integer ≥ 2 (2 and 4 run the paper's Algorithms 1 and 2, "
                             "others recursive two-region splits) or 'auto'")
-    g.add_argument("--modes", default="auto",
+    g.add_argument("--modes", default="auto", type=_modes_arg,
                    help="comma-separated modes, 1-based over non-constant eigenfunctions, or 'auto' (1 for two "
                         "regions, 1,2 for four, the first max(K-1, 2) for recursive splits)")
     g.add_argument("--algorithm", choices=["paper", "recursive"], default=s.algorithm,
@@ -176,6 +176,16 @@ def _regions_arg(text: str):
         raise argparse.ArgumentTypeError(f"expected an integer or 'auto', got {text!r}") from None
 
 
+def _modes_arg(text: str):
+    """``--modes``: 'auto' or comma-separated integers (their range is SegmentationParams' to check)."""
+    if not text or text == "auto":
+        return "auto"
+    try:
+        return [int(m) for m in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or comma-separated mode numbers, got {text!r}") from None
+
+
 def _density_params(a) -> tuple[DensityParams, GridParams]:
     d = DensityParams(radii=a.radii, knn=a.knn, long_edge_factor=a.long_edge_factor, b0=a.b0,
                       d_atoms=a.d_atoms, b=a.b)
@@ -192,7 +202,7 @@ def _eigen_params(a) -> EigenParams:
 
 def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
     """SegmentationParams from the options of :func:`add_segment_options` (``regions`` instead of ``a.regions``)."""
-    modes = "auto" if not a.modes or a.modes == "auto" else [int(m) for m in a.modes.split(",")]
+    modes = a.modes if isinstance(a.modes, list) else _modes_arg(a.modes)  # a default given as text
     return SegmentationParams(regions=a.regions if regions is None else regions, modes=modes,
                               algorithm=a.algorithm, mode_weighting=a.mode_weighting, max_regions=a.max_regions,
                               split_threshold=a.split_threshold, cleanup=not a.no_cleanup,
@@ -231,6 +241,17 @@ class _Reporter:
         return progress
 
 
+def at_least_one(text: str) -> int:
+    """argparse type: an integer >= 1 (a count of processes or jobs)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def save_result(directory: Path, result) -> None:
     """Write a stage result as ``*.npy`` files plus ``meta.json``."""
     directory.mkdir(parents=True, exist_ok=True)
@@ -241,9 +262,38 @@ def save_result(directory: Path, result) -> None:
 
 
 def load_result(directory: Path, cls):
-    meta = json.loads((directory / "meta.json").read_text())
-    arrays = {p.stem: np.load(p, allow_pickle=False) for p in directory.glob("*.npy")}
-    return cls.from_arrays(arrays, meta)
+    """A stage result written by :func:`save_result`; a directory that holds none is a VolsegError."""
+    try:
+        meta = json.loads((directory / "meta.json").read_text())
+        arrays = {p.stem: np.load(p, allow_pickle=False) for p in directory.glob("*.npy")}
+        return cls.from_arrays(arrays, meta)
+    except (OSError, ValueError, KeyError, TypeError) as exc:  # missing, cut short, or another program's files
+        raise VolsegError(f"no readable {directory.name} result in {directory} ({type(exc).__name__}: {exc}); "
+                          "give --eigen-dir the output directory of `volseg eigen -o DIR`",
+                          code="bad_eigen_dir") from None
+
+
+def _prepare_outputs(*files: str | None, folders: tuple[str, ...] = ()) -> None:
+    """Make the folders of the files about to be written (and ``folders``), before anything is computed.
+
+    A path that cannot be written (a file where a folder should be, a folder that is not writable)
+    then fails at once with a VolsegError instead of after the stages, with a traceback.
+    """
+    import os
+
+    wanted = [(str(f), Path(f).parent) for f in files if f] + [(str(d), Path(d)) for d in folders if d]
+    for path, folder in wanted:
+        for ancestor in (folder, *folder.parents):
+            if ancestor.exists():
+                if not ancestor.is_dir():
+                    raise VolsegError(f"cannot write {path}: {ancestor} is a file, not a folder", code="bad_output")
+                break
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise VolsegError(f"cannot write {path}: {exc.strerror or exc}", code="bad_output") from None
+        if not os.access(folder, os.W_OK):
+            raise VolsegError(f"cannot write {path}: {folder} is not writable", code="bad_output")
 
 
 def write_eigen_outputs(outdir: Path, dens, eig) -> None:
@@ -305,8 +355,12 @@ def _eigen_summary(dens, eig, t_read) -> str:
 def cmd_eigen(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
+        _prepare_outputs(str(Path(a.output) / "eigenvalues.json"))
         cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
-        write_eigen_outputs(Path(a.output), dens, eig)
+        try:
+            write_eigen_outputs(Path(a.output), dens, eig)
+        except OSError as exc:  # the disk filled up, a name in the way
+            raise VolsegError(f"cannot write {a.output}: {exc}", code="bad_output") from None
     except VolsegError as exc:
         print(f"volseg eigen: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
         return 2
@@ -322,6 +376,8 @@ def cmd_segment(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
         seg_params = segment_params(a)
+        _prepare_outputs(a.output, a.labels,
+                         None if not a.eigen_out or a.eigen_dir else str(Path(a.eigen_out) / "eigenvalues.json"))
         if a.eigen_dir:
             state = Path(a.eigen_dir) / _STATE
             t0 = time.perf_counter()
@@ -339,12 +395,15 @@ def cmd_segment(a) -> int:
             raise VolsegError(f"modes {explicit} need k > {max(explicit)} "
                               f"eigenpairs; there are {eig.k}", code="invalid_spec")
         seg = compute_segmentation(dens, eig, seg_params, progress=reporter.stage("segmentation"))
-        write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
-        if a.labels:
-            fmt = Path(a.labels).suffix.lstrip(".").lower() or "npy"
-            write_labels(a.labels, seg.labels, fmt if fmt in ("npy", "json", "csv") else "npy")
-        if a.eigen_out and not a.eigen_dir:
-            write_eigen_outputs(Path(a.eigen_out), dens, eig)
+        try:
+            write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
+            if a.labels:
+                fmt = Path(a.labels).suffix.lstrip(".").lower() or "npy"
+                write_labels(a.labels, seg.labels, fmt if fmt in ("npy", "json", "csv") else "npy")
+            if a.eigen_out and not a.eigen_dir:
+                write_eigen_outputs(Path(a.eigen_out), dens, eig)
+        except OSError as exc:  # the disk filled up, a name in the way
+            raise VolsegError(f"cannot write the outputs: {exc}", code="bad_output") from None
     except VolsegError as exc:
         print(f"volseg segment: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
         return 2

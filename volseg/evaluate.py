@@ -58,7 +58,7 @@ import numpy as np
 from .errors import NumericalError, VolsegError
 from .mesh import TriMesh, read_off_mesh, read_seg, split_into_connected_parts, vertex_labels_to_faces
 from .metrics import METRIC_NAMES, MeshMetricsContext, evaluate_pair
-from .cli_core import add_conductivity_options, add_segment_options, segment_params
+from .cli_core import _prepare_outputs, add_conductivity_options, at_least_one, add_segment_options, segment_params
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams, eigen_key, grid_key, stage_key
 
 log = logging.getLogger(__name__)
@@ -336,6 +336,9 @@ class BenchmarkConfig:
         # numpy's and scipy's generators take no negative seed: refused here, before any model fails on it
         if self.seed < 0 or (self.rotation is not None and self.rotation < 0):
             raise ValueError(f"the noise seed and the rotation seed must be >= 0 (got {self.seed}, {self.rotation})")
+        # a negative noise would silently score the clean points, a NaN fail every model one by one
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"the noise must be a finite fraction >= 0 of the bounding-box diagonal (got {self.noise})")
 
     def to_dict(self) -> dict:
         return {
@@ -610,7 +613,13 @@ def run_benchmark(
     root = Path(psb_dir)
     with open(root / "models.csv", newline="") as fh:
         all_ids = [r["model_id"] for r in csv.DictReader(fh)]
-    ids = all_ids if ids is None else [str(i) for i in ids]
+    if ids is None:
+        ids = all_ids
+    else:  # each model once, and every one known before a process starts on them
+        ids = list(dict.fromkeys(str(i) for i in ids))
+        missing = [i for i in ids if i not in set(all_ids)]
+        if missing:
+            raise VolsegError(f"models not in {root / 'models.csv'}: {', '.join(missing)}", code="unknown_model")
     tasks = [(str(root), mid, config, None if cache_dir is None else str(cache_dir)) for mid in ids]
     records: list[dict] = []
     if jobs > 1 and len(tasks) > 1:
@@ -704,11 +713,16 @@ def format_table(rows: Sequence[tuple[str, dict]], categories: dict | None = Non
     return "\n".join(lines)
 
 
+def _variant(config: dict) -> list[str]:
+    """What sets a run apart from a clean one in the models' own pose: its noise and its turn, in words."""
+    noise = config.get("noise") or 0.0
+    rotation = config.get("rotation")
+    return [f"noise {100 * noise:g} %"] * bool(noise) + [f"rotated (seed {rotation})"] * (rotation is not None)
+
+
 def _result_rows(result: dict) -> list[tuple[str, dict]]:
     method = result["config"]["method"]
-    noise = result["config"]["noise"]
-    rotation = result["config"].get("rotation")
-    suffix = (f", noise {100 * noise:g} %" if noise else "") + (f", rotated (seed {rotation})" if rotation is not None else "")
+    suffix = "".join(f", {v}" for v in _variant(result["config"]))
     rows = []
     for proto, entry in result["summary"].items():
         extra = ""
@@ -965,14 +979,12 @@ def _default_psb_dir() -> Path:
 
 
 def _short_name(result: dict, path: str) -> str:
-    """A column name for a result in a comparison: its method and noise, else the file name."""
+    """A column name for a result in a comparison: its method, noise and turn (the table's row names), else
+    the file name."""
     config = result.get("config", {})
     if "method" not in config:
         return Path(path).stem
-    noise = config.get("noise") or 0.0
-    rotation = config.get("rotation")
-    return (config["method"] + (f" {100 * noise:g} % noise" if noise else "")
-            + (f" rotated {rotation}" if rotation is not None else ""))
+    return " ".join([config["method"], *_variant(config)])
 
 
 def cmd_evaluate(a) -> int:
@@ -1040,7 +1052,13 @@ def cmd_evaluate(a) -> int:
             flush=True,
         )
 
-    result = run_benchmark(psb, config, ids, None if a.no_cache else a.cache_dir, a.jobs, progress)
+    try:
+        # the result's and the pictures' folders first: a name in the way fails now, not after the run
+        _prepare_outputs(a.output, folders=(a.pictures,) if a.pictures else ())
+        result = run_benchmark(psb, config, ids, None if a.no_cache else a.cache_dir, a.jobs, progress)
+    except VolsegError as exc:  # an unknown model id, an unreadable mesh or segmentation, an output path
+        print(f"volseg evaluate: error: {exc}", file=sys.stderr)
+        return 2
     table = result_table(result, "auto" if "auto" in config.protocols else config.protocols[0])
     print(table)
     failed = sorted({m for e in result["summary"].values() for m in e["failed"]})
@@ -1087,7 +1105,7 @@ def register(sub) -> None:
     p.add_argument("--solver", default=None, help="eigensolver (default arpack-pardiso where available, else auto)")
     p.add_argument("--cache-dir", default=str(default_cache_dir()), help="where density and eigen results are kept")
     p.add_argument("--no-cache", action="store_true", help="compute everything afresh and keep nothing")
-    p.add_argument("--jobs", type=int, default=1, help="models evaluated in parallel (processes)")
+    p.add_argument("--jobs", type=at_least_one, default=1, help="models evaluated in parallel (processes)")
     p.add_argument("-o", "--output", default=None, metavar="RESULT.json", help="write every number as JSON")
     p.add_argument("--progress", action="store_true", help="a line per model on stderr even when it is not a terminal")
     p.add_argument("--pictures", default=None, metavar="DIR",

@@ -32,7 +32,7 @@ from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
 from .eigen import _start_vector, canonical_null_space
-from .errors import NumericalError
+from .errors import DegenerateInput, NumericalError
 from .params import EigenParams
 
 log = logging.getLogger(__name__)
@@ -78,6 +78,12 @@ def surface_laplacian(points: np.ndarray, n_neighbors: int = 30) -> tuple[sp.csr
     """
     import robust_laplacian
 
+    n = int(np.asarray(points).shape[0])
+    if n_neighbors >= n:  # robust_laplacian's own RuntimeError would reach the user as a traceback
+        raise DegenerateInput(
+            f"the surface Laplacian's local triangulations take {n_neighbors} neighbours of every point, but "
+            f"the cloud has only {n} distinct points: give eigen.surface_neighbors below {n}", where="eigen"
+        )
     lap, mass = robust_laplacian.point_cloud_laplacian(np.asarray(points, dtype=np.float64), n_neighbors=n_neighbors)
     return sp.csr_matrix(lap), sp.csr_matrix(mass)
 

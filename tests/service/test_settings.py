@@ -32,6 +32,35 @@ def test_env_and_validation(monkeypatch):
         Settings(density_soft_time_limit=700)  # above the hard limit
 
 
+def _volseg(*args: str, **env: str):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "volseg.cli", *args], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, **env}, cwd=live.REPO)
+
+
+def test_bad_options_and_variables_of_the_service_commands_are_a_message_not_a_traceback():
+    """An out-of-range --port or VOLSEG_* variable used to end in pydantic's traceback, --workers 0 to be taken
+    as the default, and `volseg gc` against a Redis that does not answer in redis-py's traceback (with the
+    URL's password in it).  Each is now one line naming the problem, before anything starts."""
+    for args, env, expected in (
+        (("serve", "--port", "99999"), {}, "port: Input should be less than or equal to 65535"),
+        (("serve",), {"VOLSEG_PORT": "eighty"}, "port: Input should be a valid integer"),
+        (("worker",), {"VOLSEG_VISIBILITY_TIMEOUT": "100"}, "visibility"),
+        (("serve", "--workers", "0"), {}, "argument --workers: must be at least 1, got 0"),
+        (("worker", "--concurrency", "-1"), {}, "argument --concurrency: must be at least 1, got -1"),
+    ):
+        r = _volseg(*args, **env)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert expected in r.stderr, r.stderr
+    r = _volseg("gc", "--redis-url", "redis://:hunter2@127.0.0.1:1/0")
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "volseg gc: error: cannot reach Redis at redis://:***@127.0.0.1:1/0" in r.stderr
+    assert "hunter2" not in r.stderr
+
+
 def _get_healthz(sock) -> bytes:
     sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     data = b""

@@ -58,6 +58,39 @@ def test_bad_input_exits_2_with_a_message(tmp_path):
     r = _volseg("segment", str(bad), "-o", str(tmp_path / "x.ply"))
     assert r.returncode == 2
     assert "error" in r.stderr.lower() and ("nan" in r.stderr.lower() or "finite" in r.stderr.lower())
+    for modes in ("a", "1,x"):  # int('a') used to end in a traceback
+        r = _volseg("segment", str(SAMPLE), "-o", str(tmp_path / "x.ply"), "--modes", modes)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert f"argument --modes: expected 'auto' or comma-separated mode numbers, got '{modes}'" in r.stderr
+
+
+def test_outputs_that_cannot_be_written_and_a_wrong_eigen_dir_exit_2_at_once(tmp_path):
+    """Each used to end in a traceback, the output paths only after the stages had run: now a folder in
+    the way or an --eigen-dir that is no `volseg eigen` output is a one-line error before any stage,
+    and missing folders of the outputs are made."""
+    in_the_way = tmp_path / "afile"
+    in_the_way.write_text("not a folder")
+    for args in (("segment", str(SAMPLE), "-o", str(in_the_way / "o.ply")),
+                 ("segment", str(SAMPLE), "-o", str(tmp_path / "o.ply"), "--labels", str(in_the_way / "l.npy")),
+                 ("eigen", str(SAMPLE), "-o", str(in_the_way / "eig"))):
+        r = _volseg(*args)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert f"{in_the_way} is a file, not a folder" in r.stderr
+        assert "nodes in Ω" not in r.stdout and not (tmp_path / "o.ply").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cut_short = tmp_path / "cut_short" / "state" / "density"
+    cut_short.mkdir(parents=True)
+    (cut_short / "meta.json").write_text('{"b": 1.0, "grid"')
+    for eigen_dir in (empty, tmp_path / "cut_short", tmp_path / "missing"):
+        r = _volseg("segment", str(SAMPLE), "-o", str(tmp_path / "o.ply"), "--eigen-dir", str(eigen_dir))
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert "no readable density result" in r.stderr and "volseg eigen -o DIR" in r.stderr
+    out, labels = tmp_path / "new" / "deeper" / "seg.ply", tmp_path / "new" / "labels.csv"
+    r = _volseg("segment", str(SAMPLE), "-o", str(out), "--labels", str(labels), "--regions", "2")
+    assert r.returncode == 0, r.stderr
+    n = read_cloud(SAMPLE).points.shape[0]
+    assert plyfile.PlyData.read(str(out))["vertex"].count == n and len(labels.read_text().splitlines()) == n + 1
 
 
 def test_help_lists_every_option_with_default():

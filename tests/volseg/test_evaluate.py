@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from volseg import shapes
+from volseg.errors import VolsegError
 from volseg.params import EigenParams, GridParams, SegmentationParams, Spec
 from volseg.pipeline import compute_density, compute_eigen, compute_segmentation
 from volseg.segment import coherent_parts, knn_graph, segment_eigenfunctions_many
@@ -252,6 +253,22 @@ def test_surface_method_eigenpairs_and_segmentation():
     assert len(res.regions) == 3 and by_ball_accuracy(res.labels, truth) >= 0.9
 
 
+def test_surface_method_on_fewer_points_than_its_neighbours_is_a_clear_error():
+    """robust_laplacian's 'k+1 is greater than number of points' used to reach the user as a traceback
+    (an internal error in a job); it is now the input's error, naming both numbers."""
+    from volseg.errors import DegenerateInput
+
+    rng = np.random.default_rng(4)
+    pts = rng.standard_normal((40, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    dens = compute_density(pts)
+    with pytest.raises(DegenerateInput, match="take 60 neighbours of every point, but the cloud has only 40") as info:
+        compute_eigen(dens, EigenParams(k=4, method="surface", surface_neighbors=60))
+    assert info.value.to_dict()["code"] == "degenerate_input"
+    eig = compute_eigen(dens, EigenParams(k=4, method="surface", surface_neighbors=20))  # below 40: solved
+    assert abs(eig.eigenvalues[0]) < 1e-6 * eig.eigenvalues[1] and np.all(np.diff(eig.eigenvalues) >= 0)
+
+
 # --------------------------------------------------------------------------- benchmark harness
 
 
@@ -310,6 +327,42 @@ def test_negative_seeds_are_refused_before_any_model_runs(tmp_path, capsys):
     for flag in (["--rotate", "-1"], ["--seed", "-3"]):
         assert main(["evaluate", "--psb", str(psb), *flag]) == 2
         assert "must be >= 0" in capsys.readouterr().err
+
+
+def test_bad_noise_unknown_models_and_no_jobs_are_refused_before_any_model_runs(tmp_path, capsys):
+    """A negative noise used to score the clean points silently, a NaN to fail every model one by one,
+    an unknown model id to end in a traceback, --jobs 0 to be taken and an output path with a file in the
+    way to fail after the whole run: each is now a one-line error
+    (exit status 2), checked before a model is read — this PSB folder has a models.csv and no meshes."""
+    from volseg.cli import main
+    from volseg.evaluate import BenchmarkConfig, run_benchmark
+
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="noise must be a finite fraction"):
+            BenchmarkConfig(noise=bad)
+    assert BenchmarkConfig(noise=0.0).noise == 0.0
+    psb = tmp_path / "psb"
+    psb.mkdir()
+    (psb / "models.csv").write_text("model_id,category\n52,Glasses\n")
+    for noise in ("-1", "nan"):
+        assert main(["evaluate", "--psb", str(psb), "--noise", noise]) == 2
+        assert "noise must be a finite fraction" in capsys.readouterr().err
+    with pytest.raises(VolsegError, match="models not in .*: 99999, 7") as info:
+        run_benchmark(psb, BenchmarkConfig(), ids=["52", "99999", "7"])
+    assert info.value.code == "unknown_model"
+    assert main(["evaluate", "--psb", str(psb), "--models", "52,99999", "--jobs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "volseg evaluate: error: models not in" in err and "99999" in err and "Traceback" not in err
+    in_the_way = tmp_path / "afile"
+    in_the_way.write_text("")
+    for output in (["-o", str(in_the_way / "r.json")], ["--pictures", str(in_the_way / "png")]):
+        assert main(["evaluate", "--psb", str(psb), "--models", "52", *output]) == 2
+        assert f"{in_the_way} is a file, not a folder" in capsys.readouterr().err
+    for jobs in ("0", "-3", "two"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["evaluate", "--psb", str(psb), "--jobs", jobs])
+        assert exit_info.value.code == 2
+        assert "--jobs" in capsys.readouterr().err
 
 
 def _human_reference(model_id: str) -> dict:
@@ -377,6 +430,9 @@ def test_benchmark_rerun_uses_the_cache(glasses_and_hand):
     again = run_benchmark(psb, BenchmarkConfig(protocols=("auto",)), ids=["52"], cache_dir=cache)
     rec = again["models"][0]
     assert rec["eigen"]["cached"] and rec["eigen"]["key"] == first["models"][0]["eigen"]["key"]
+    # a model named twice is scored once, so it does not weigh twice in the averages
+    twice = run_benchmark(psb, BenchmarkConfig(protocols=("auto",)), ids=["52", "52"], cache_dir=cache)
+    assert [m["model_id"] for m in twice["models"]] == ["52"] and twice["summary"]["auto"]["all"]["models"] == 1
     assert rec["auto"]["metrics"] == first["models"][0]["auto"]["metrics"]
     assert rec["seconds"]["stages"] < 5
 
@@ -725,6 +781,13 @@ def test_evaluate_compare_prints_the_paired_table(tmp_path, capsys):
     assert "| volumetric | surface | volumetric − surface |" in printed
     assert "| auto | CD | 0.2500 | 0.3250 | -0.0750 | [-0.1000, -0.0500] | 2 / 0 | 2 |" in printed
     assert printed.count("| by-segmentation |") == 7
+    # the columns of a noisy, turned run read like the rows of its table
+    noisy = _result({"1": {"CD": 0.35}, "2": {"CD": 0.30}}, noise=0.01)
+    noisy["config"]["rotation"] = 2
+    b.write_text(json.dumps(noisy))
+    assert main(["evaluate", "--compare", str(a), str(b)]) == 0
+    assert "| volumetric | volumetric noise 1 % rotated (seed 2) | volumetric − volumetric noise 1 % rotated (seed 2) |" \
+        in capsys.readouterr().out
     c = tmp_path / "c.json"
     c.write_text(json.dumps(_result({"3": {"CD": 0.1}})))
     assert main(["evaluate", "--compare", str(a), str(c)]) == 2
