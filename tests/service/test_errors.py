@@ -71,6 +71,24 @@ def test_bad_spec_is_422_naming_the_field(client, dumbbell_cloud, spec, field):
     assert body["detail"].startswith(fields[0])
 
 
+def test_surface_neighbours_beyond_the_clouds_points_are_refused_before_queuing(client):
+    """The surface baseline triangulates each point's `surface_neighbors` nearest points: a spec asking for
+    more than the cloud has is refused with the numbers (it used to queue a job that failed internal_error)."""
+    rng = np.random.default_rng(11)
+    pts = rng.standard_normal((60, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    text = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in pts)
+    r = client.post("/v1/clouds", files={"file": ("sphere60.xyz", text.encode(), "text/plain")})
+    assert r.status_code == 201, r.text
+    cloud = r.json()["id"]
+    body = problem(client.post("/v1/jobs", json={"cloud_id": cloud, "spec": {"eigen": {
+        "method": "surface", "surface_neighbors": 80}}}), 422, "degenerate_input")
+    assert "surface_neighbors = 80" in body["detail"] and "(60)" in body["detail"]
+    r = client.post("/v1/jobs", json={"cloud_id": cloud, "spec": {"eigen": {"method": "surface", "surface_neighbors": 30}}})
+    assert r.status_code == 202, r.text  # below the points: queued as usual
+    assert client.delete(f"/v1/jobs/{r.json()['id']}").status_code in (200, 204)
+
+
 def test_bad_spec_in_the_multipart_form_is_422(client, dumbbell):
     data, _ = dumbbell
     r = client.post("/v1/jobs", files={"cloud": ("d.ply", data)}, data={"spec": '{"segmentation": {"regions": 65}}'})
