@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -273,14 +274,12 @@ def load_result(directory: Path, cls):
                           code="bad_eigen_dir") from None
 
 
-def _prepare_outputs(*files: str | None, folders: tuple[str, ...] = ()) -> None:
+def prepare_outputs(*files: str | None, folders: tuple[str, ...] = ()) -> None:
     """Make the folders of the files about to be written (and ``folders``), before anything is computed.
 
     A path that cannot be written (a file where a folder should be, a folder that is not writable)
     then fails at once with a VolsegError instead of after the stages, with a traceback.
     """
-    import os
-
     wanted = [(str(f), Path(f).parent) for f in files if f] + [(str(d), Path(d)) for d in folders if d]
     for path, folder in wanted:
         for ancestor in (folder, *folder.parents):
@@ -355,7 +354,7 @@ def _eigen_summary(dens, eig, t_read) -> str:
 def cmd_eigen(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
-        _prepare_outputs(str(Path(a.output) / "eigenvalues.json"))
+        prepare_outputs(str(Path(a.output) / "eigenvalues.json"))
         cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
         try:
             write_eigen_outputs(Path(a.output), dens, eig)
@@ -376,7 +375,7 @@ def cmd_segment(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
         seg_params = segment_params(a)
-        _prepare_outputs(a.output, a.labels,
+        prepare_outputs(a.output, a.labels,
                          None if not a.eigen_out or a.eigen_dir else str(Path(a.eigen_out) / "eigenvalues.json"))
         if a.eigen_dir:
             state = Path(a.eigen_dir) / _STATE

@@ -58,7 +58,7 @@ import numpy as np
 from .errors import NumericalError, VolsegError
 from .mesh import TriMesh, read_off_mesh, read_seg, split_into_connected_parts, vertex_labels_to_faces
 from .metrics import METRIC_NAMES, MeshMetricsContext, evaluate_pair
-from .cli_core import _prepare_outputs, add_conductivity_options, at_least_one, add_segment_options, segment_params
+from .cli_core import add_conductivity_options, add_segment_options, at_least_one, prepare_outputs, segment_params
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams, eigen_key, grid_key, stage_key
 
 log = logging.getLogger(__name__)
@@ -1054,7 +1054,7 @@ def cmd_evaluate(a) -> int:
 
     try:
         # the result's and the pictures' folders first: a name in the way fails now, not after the run
-        _prepare_outputs(a.output, folders=(a.pictures,) if a.pictures else ())
+        prepare_outputs(a.output, folders=(a.pictures,) if a.pictures else ())
         result = run_benchmark(psb, config, ids, None if a.no_cache else a.cache_dir, a.jobs, progress)
     except VolsegError as exc:  # an unknown model id, an unreadable mesh or segmentation, an output path
         print(f"volseg evaluate: error: {exc}", file=sys.stderr)
