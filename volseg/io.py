@@ -44,6 +44,9 @@ _UNSUPPORTED_SUFFIXES = {
     ".npz": "NPZ archives", ".pcd": "PCD", ".las": "LAS", ".laz": "LAZ", ".e57": "E57",
     ".obj": "OBJ", ".stl": "STL", ".vtk": "VTK", ".vtp": "VTK XML", ".ptx": "PTX",
     ".pts": "PTS", ".glb": "glTF", ".gltf": "glTF", ".xyzrgb": "XYZRGB",
+    # volume meshes (libigl's tutorial data has .mesh): their text would otherwise be read as columns
+    ".mesh": "MEDIT meshes", ".msh": "Gmsh meshes", ".wrl": "VRML", ".dae": "COLLADA", ".fbx": "FBX",
+    ".3ds": "3DS",
 }
 
 _NUMPY_MAGIC = b"\x93NUMPY"

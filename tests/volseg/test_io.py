@@ -510,6 +510,10 @@ def test_unsupported_formats_and_unreadable_paths(tmp_path):
         read_cloud(b"whatever", filename="scan.pcd")
     with pytest.raises(UnsupportedFormat, match="compressed"):
         read_cloud(tmp_path / "x.ply.gz")
+    # a MEDIT volume mesh (libigl's octopus-low.mesh) used to fail as text columns: "found 2 (line 2)"
+    medit = b"MeshVersionFormatted 1\nDimension 3\nVertices\n4\n0 0 0 0\n1 0 0 0\n0 1 0 0\n0 0 1 0\nEnd\n"
+    with pytest.raises(UnsupportedFormat, match=r"MEDIT meshes \(\.mesh\) is not supported; supported: "):
+        read_cloud(medit, filename="octopus-low.mesh")
     with pytest.raises(InputError, match="cannot read"):
         read_cloud(tmp_path / "missing.ply")
 
