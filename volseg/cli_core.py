@@ -375,6 +375,10 @@ def cmd_segment(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
         seg_params = segment_params(a)
+        if a.labels and Path(a.labels).suffix.lower() not in (".npy", ".json", ".csv"):
+            # the suffix picks the format: a labels.txt used to receive NPY bytes without a word
+            raise VolsegError(f"--labels {a.labels}: the suffix picks the format, one of .npy, .json or .csv",
+                              code="bad_output")
         prepare_outputs(a.output, a.labels,
                          None if not a.eigen_out or a.eigen_dir else str(Path(a.eigen_out) / "eigenvalues.json"))
         if a.eigen_dir:
@@ -397,8 +401,7 @@ def cmd_segment(a) -> int:
         try:
             write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
             if a.labels:
-                fmt = Path(a.labels).suffix.lstrip(".").lower() or "npy"
-                write_labels(a.labels, seg.labels, fmt if fmt in ("npy", "json", "csv") else "npy")
+                write_labels(a.labels, seg.labels, Path(a.labels).suffix.lstrip(".").lower())
             if a.eigen_out and not a.eigen_dir:
                 write_eigen_outputs(Path(a.eigen_out), dens, eig)
         except OSError as exc:  # the disk filled up, a name in the way
@@ -478,7 +481,8 @@ def register(sub) -> None:
                        description="Run density, eigensolve and VPCMS segmentation and write a labelled PLY.")
     p.add_argument("input", help="point cloud: PLY, XYZ/TXT/CSV, OFF or NPY")
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT.ply", help="labelled PLY to write")
-    p.add_argument("--labels", default=None, metavar="OUT.npy", help="also write the labels (.npy, .json or .csv)")
+    p.add_argument("--labels", default=None, metavar="OUT.npy",
+                   help="also write the labels; the suffix picks the format: .npy, .json or .csv")
     p.add_argument("--eigen-dir", default=None, help="reuse the output directory of an earlier `volseg eigen`")
     p.add_argument("--eigen-out", default=None, help="also write the eigen outputs to this directory")
     p.add_argument("--ascii", action="store_true", help="ASCII PLY instead of binary little-endian")

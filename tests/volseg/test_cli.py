@@ -77,6 +77,10 @@ def test_outputs_that_cannot_be_written_and_a_wrong_eigen_dir_exit_2_at_once(tmp
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert f"{in_the_way} is a file, not a folder" in r.stderr
         assert "nodes in Ω" not in r.stdout and not (tmp_path / "o.ply").exists()
+    for labels in ("labels.txt", "labels"):  # the suffix picks the format; these got NPY bytes silently
+        r = _volseg("segment", str(SAMPLE), "-o", str(tmp_path / "o.ply"), "--labels", str(tmp_path / labels))
+        assert r.returncode == 2 and "the suffix picks the format, one of .npy, .json or .csv" in r.stderr, r.stderr
+        assert not (tmp_path / labels).exists() and not (tmp_path / "o.ply").exists()
     empty = tmp_path / "empty"
     empty.mkdir()
     cut_short = tmp_path / "cut_short" / "state" / "density"
