@@ -245,6 +245,9 @@ def cmd_apikey(args: argparse.Namespace) -> int:
     from .auth import new_key
     from .settings import Settings
 
+    if not args.name:  # the entry would be a key without a client name
+        sys.stderr.write("volseg apikey: the client name is empty (letters, digits, _ . @ -)\n")
+        return 2
     key, entry = new_key(args.name)
     try:
         Settings(api_keys=[entry])

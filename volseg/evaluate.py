@@ -578,6 +578,26 @@ def _evaluate_one(args) -> dict:
         return {"model_id": model.model_id, "category": model.category, "error": message}
 
 
+def benchmark_ids(psb_dir: str | Path, ids: Iterable[str] | None = None) -> list[str]:
+    """The model ids of ``psb_dir``'s ``models.csv`` (all, or ``ids`` each once, in their order).
+
+    Raises
+    ------
+    VolsegError
+        ``unknown_model`` for an id the benchmark does not hold, before any model is read.
+    """
+    root = Path(psb_dir)
+    with open(root / "models.csv", newline="") as fh:
+        all_ids = [r["model_id"] for r in csv.DictReader(fh)]
+    if ids is None:
+        return all_ids
+    ids = list(dict.fromkeys(str(i) for i in ids))
+    missing = [i for i in ids if i not in set(all_ids)]
+    if missing:
+        raise VolsegError(f"models not in {root / 'models.csv'}: {', '.join(missing)}", code="unknown_model")
+    return ids
+
+
 def run_benchmark(
     psb_dir: str | Path,
     config: BenchmarkConfig = BenchmarkConfig(),
@@ -611,15 +631,7 @@ def run_benchmark(
     """
     t0 = time.perf_counter()
     root = Path(psb_dir)
-    with open(root / "models.csv", newline="") as fh:
-        all_ids = [r["model_id"] for r in csv.DictReader(fh)]
-    if ids is None:
-        ids = all_ids
-    else:  # each model once, and every one known before a process starts on them
-        ids = list(dict.fromkeys(str(i) for i in ids))
-        missing = [i for i in ids if i not in set(all_ids)]
-        if missing:
-            raise VolsegError(f"models not in {root / 'models.csv'}: {', '.join(missing)}", code="unknown_model")
+    ids = benchmark_ids(root, ids)
     tasks = [(str(root), mid, config, None if cache_dir is None else str(cache_dir)) for mid in ids]
     records: list[dict] = []
     if jobs > 1 and len(tasks) > 1:
@@ -987,17 +999,33 @@ def _short_name(result: dict, path: str) -> str:
     return " ".join([config["method"], *_variant(config)])
 
 
+def _read_results(paths: Sequence[str], table: bool = False) -> list[dict]:
+    """The ``volseg evaluate -o`` results in ``paths``; ValueError naming a file that holds none.
+
+    ``table``: also what :func:`result_table` reads (the configuration and the summary).
+    """
+    results = []
+    for path in paths:
+        doc = json.loads(Path(path).read_text())
+        needs = {"models": list} | ({"config": dict, "summary": dict} if table else {})
+        wrong = [key for key, kind in needs.items() if not isinstance(doc, dict) or not isinstance(doc.get(key), kind)]
+        if wrong or (table and "method" not in doc["config"]):
+            raise ValueError(f"{path} is not a `volseg evaluate -o` result (no {', '.join(wrong) or 'config.method'})")
+        results.append(doc)
+    return results
+
+
 def cmd_evaluate(a) -> int:
     if a.compare:
         try:
-            results = [json.loads(Path(f).read_text()) for f in a.compare]
+            results = _read_results(a.compare)
             names = [_short_name(r, f) for r, f in zip(results, a.compare)]
             if names[0] == names[1]:
                 names = [Path(f).stem for f in a.compare]
             ids = a.models.split(",") if a.models else None
             comparison = compare_results(results[0], results[1], ids, seed=a.seed)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            print(f"volseg evaluate: error: cannot compare {' and '.join(a.compare)}: {exc!r}", file=sys.stderr)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            print(f"volseg evaluate: error: cannot compare {' and '.join(a.compare)}: {exc}", file=sys.stderr)
             return 2
         if not comparison:
             print("volseg evaluate: error: the two results have no model and protocol in common", file=sys.stderr)
@@ -1006,11 +1034,12 @@ def cmd_evaluate(a) -> int:
         return 0
     if a.table:
         try:
-            results = [json.loads(Path(f).read_text()) for f in a.table]
-        except (OSError, ValueError) as exc:
-            print(f"volseg evaluate: error: cannot read {exc}", file=sys.stderr)
+            results = _read_results(a.table, table=True)
+            table = result_table(results, None if a.no_categories else "auto")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            print(f"volseg evaluate: error: cannot read the results: {exc}", file=sys.stderr)
             return 2
-        print(result_table(results, None if a.no_categories else "auto"))
+        print(table)
         return 0
     psb = Path(a.psb) if a.psb else _default_psb_dir()
     if not (psb / "models.csv").exists():
@@ -1055,6 +1084,8 @@ def cmd_evaluate(a) -> int:
     try:
         # the result's and the pictures' folders first: a name in the way fails now, not after the run
         prepare_outputs(a.output, folders=(a.pictures,) if a.pictures else ())
+        if a.pictures:  # their models known too, before the run they are drawn after
+            benchmark_ids(psb, a.picture_models.split(","))
         result = run_benchmark(psb, config, ids, None if a.no_cache else a.cache_dir, a.jobs, progress)
     except VolsegError as exc:  # an unknown model id, an unreadable mesh or segmentation, an output path
         print(f"volseg evaluate: error: {exc}", file=sys.stderr)

@@ -55,6 +55,8 @@ def test_bad_options_and_variables_of_the_service_commands_are_a_message_not_a_t
         r = _volseg(*args, **env)
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert expected in r.stderr, r.stderr
+    r = _volseg("apikey", "")  # printed an entry ':<hash>' with no client name
+    assert r.returncode == 2 and "the client name is empty" in r.stderr and "entry" not in r.stdout
     r = _volseg("gc", "--redis-url", "redis://:hunter2@127.0.0.1:1/0")
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     assert "volseg gc: error: cannot reach Redis at redis://:***@127.0.0.1:1/0" in r.stderr

@@ -358,6 +358,10 @@ def test_bad_noise_unknown_models_and_no_jobs_are_refused_before_any_model_runs(
     for output in (["-o", str(in_the_way / "r.json")], ["--pictures", str(in_the_way / "png")]):
         assert main(["evaluate", "--psb", str(psb), "--models", "52", *output]) == 2
         assert f"{in_the_way} is a file, not a folder" in capsys.readouterr().err
+    # the pictures' models are drawn after the run: an unknown one is refused before it
+    assert main(["evaluate", "--psb", str(psb), "--models", "52", "--pictures", str(tmp_path / "png"),
+                 "--picture-models", "52,424242"]) == 2
+    assert "models not in" in (err := capsys.readouterr().err) and "424242" in err and "Traceback" not in err
     for jobs in ("0", "-3", "two"):
         with pytest.raises(SystemExit) as exit_info:
             main(["evaluate", "--psb", str(psb), "--jobs", jobs])
@@ -796,6 +800,15 @@ def test_evaluate_compare_prints_the_paired_table(tmp_path, capsys):
     broken.write_text('{"models": [{"model_id": "1"')  # a run cut short
     assert main(["evaluate", "--compare", str(a), str(broken)]) == 2
     assert "cannot compare" in capsys.readouterr().err
+    # JSON that is no result (a list; a dict without the table's parts) used to end in a traceback
+    listed, bare = tmp_path / "list.json", tmp_path / "bare.json"
+    listed.write_text("[1, 2]")
+    bare.write_text('{"models": []}')
+    assert main(["evaluate", "--compare", str(a), str(listed)]) == 2
+    assert f"{listed} is not a `volseg evaluate -o` result (no models)" in capsys.readouterr().err
+    for other, missing in ((listed, "models, config, summary"), (bare, "config, summary")):
+        assert main(["evaluate", "--table", str(other)]) == 2
+        assert f"{other} is not a `volseg evaluate -o` result (no {missing})" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- a given K from the automatic partition
