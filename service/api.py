@@ -518,14 +518,10 @@ def check_estimate(svc: Services, cloud_id: str, spec: Spec) -> dict:
             f"the spec's parameters make the job impossible to size ({exc}); check spec.density and spec.grid",
             code="limit_exceeded",
         ) from None
-    if spec.eigen.method == "surface" and spec.eigen.surface_neighbors >= g.distinct_points:
-        # the surface Laplacian triangulates each point's neighbours: the worker would fail the job at once
-        raise Problem(
-            422,
-            f"spec.eigen.surface_neighbors = {spec.eigen.surface_neighbors} needs more distinct points than "
-            f"cloud {cloud_id} has ({g.distinct_points}): give it below {g.distinct_points}",
-            code="degenerate_input",
-        )
+    if spec.eigen.method == "surface":  # the worker would fail the job at once (422 degenerate_input)
+        from volseg.surface import check_surface_neighbours  # here, not at start-up: it loads the eigen stack
+
+        check_surface_neighbours(g.distinct_points, spec.eigen.surface_neighbors)
     est = limits.costs(g, spec.eigen, svc.settings)
     problems = limits.violations(est, spec, svc.settings)
     view = est.as_dict()

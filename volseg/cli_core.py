@@ -354,7 +354,7 @@ def _eigen_summary(dens, eig, t_read) -> str:
 def cmd_eigen(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
-        prepare_outputs(str(Path(a.output) / "eigenvalues.json"))
+        prepare_outputs(folders=(a.output,))
         cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
         try:
             write_eigen_outputs(Path(a.output), dens, eig)
@@ -369,18 +369,17 @@ def cmd_eigen(a) -> int:
 
 def cmd_segment(a) -> int:
     from .io import read_cloud
-    from .output import write_labelled_ply, write_labels
+    from .output import LABEL_FORMATS, write_labelled_ply, write_labels
     from .pipeline import DensityResult, EigenResult, compute_segmentation
 
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
         seg_params = segment_params(a)
-        if a.labels and Path(a.labels).suffix.lower() not in (".npy", ".json", ".csv"):
+        if a.labels and Path(a.labels).suffix.lower().lstrip(".") not in LABEL_FORMATS:
             # the suffix picks the format: a labels.txt used to receive NPY bytes without a word
             raise VolsegError(f"--labels {a.labels}: the suffix picks the format, one of .npy, .json or .csv",
                               code="bad_output")
-        prepare_outputs(a.output, a.labels,
-                         None if not a.eigen_out or a.eigen_dir else str(Path(a.eigen_out) / "eigenvalues.json"))
+        prepare_outputs(a.output, a.labels, folders=(a.eigen_out,) if a.eigen_out and not a.eigen_dir else ())
         if a.eigen_dir:
             state = Path(a.eigen_dir) / _STATE
             t0 = time.perf_counter()

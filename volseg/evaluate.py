@@ -127,6 +127,14 @@ class BenchmarkModel:
         return [int(np.unique(h).size) for h in self.human]
 
 
+def _known_ids(root: Path, known, ids: list[str]) -> list[str]:
+    """``ids`` when every one is in ``known`` (the ids of ``root``'s models.csv), else ``unknown_model``."""
+    missing = [i for i in ids if i not in known]
+    if missing:
+        raise VolsegError(f"models not in {root / 'models.csv'}: {', '.join(missing)}", code="unknown_model")
+    return ids
+
+
 def load_models(psb_dir: str | Path, ids: Iterable[str] | None = None) -> list[BenchmarkModel]:
     """Read ``models.csv``, the ``off/<id>.off`` meshes and the ``seg/<id>/<id>_<j>.seg`` files.
 
@@ -144,13 +152,9 @@ def load_models(psb_dir: str | Path, ids: Iterable[str] | None = None) -> list[B
     root = Path(psb_dir)
     with open(root / "models.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    wanted = None if ids is None else [str(i) for i in ids]
-    by_id = {r["model_id"]: r for r in rows}
-    if wanted is not None:
-        missing = [i for i in wanted if i not in by_id]
-        if missing:
-            raise VolsegError(f"models not in {root / 'models.csv'}: {', '.join(missing)}", code="unknown_model")
-        rows = [by_id[i] for i in wanted]
+    if ids is not None:
+        by_id = {r["model_id"]: r for r in rows}
+        rows = [by_id[i] for i in _known_ids(root, by_id, [str(i) for i in ids])]
     models = []
     for r in rows:
         mid = r["model_id"]
@@ -591,11 +595,7 @@ def benchmark_ids(psb_dir: str | Path, ids: Iterable[str] | None = None) -> list
         all_ids = [r["model_id"] for r in csv.DictReader(fh)]
     if ids is None:
         return all_ids
-    ids = list(dict.fromkeys(str(i) for i in ids))
-    missing = [i for i in ids if i not in set(all_ids)]
-    if missing:
-        raise VolsegError(f"models not in {root / 'models.csv'}: {', '.join(missing)}", code="unknown_model")
-    return ids
+    return _known_ids(root, set(all_ids), list(dict.fromkeys(str(i) for i in ids)))
 
 
 def run_benchmark(

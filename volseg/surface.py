@@ -62,6 +62,20 @@ def inverse_distance_weights(
     return idx, w
 
 
+def check_surface_neighbours(n_points: int, n_neighbors: int) -> None:
+    """Refuse ``n_neighbors`` ≥ the distinct points (DegenerateInput naming both numbers).
+
+    robust_laplacian's own ``RuntimeError: k+1 is greater than number of points`` would reach the
+    user as a traceback; the service calls this before it queues a job (``service.api``).
+    """
+    if n_neighbors >= n_points:
+        raise DegenerateInput(
+            f"the surface Laplacian's local triangulations take {n_neighbors} neighbours of every point, but "
+            f"the cloud has only {n_points} distinct points: give eigen.surface_neighbors below {n_points}",
+            where="eigen",
+        )
+
+
 def surface_laplacian(points: np.ndarray, n_neighbors: int = 30) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """Point-cloud Laplacian ``L`` (PSD, weak form) and lumped mass ``M`` of ``robust-laplacian``.
 
@@ -78,12 +92,7 @@ def surface_laplacian(points: np.ndarray, n_neighbors: int = 30) -> tuple[sp.csr
     """
     import robust_laplacian
 
-    n = int(np.asarray(points).shape[0])
-    if n_neighbors >= n:  # robust_laplacian's own RuntimeError would reach the user as a traceback
-        raise DegenerateInput(
-            f"the surface Laplacian's local triangulations take {n_neighbors} neighbours of every point, but "
-            f"the cloud has only {n} distinct points: give eigen.surface_neighbors below {n}", where="eigen"
-        )
+    check_surface_neighbours(int(np.asarray(points).shape[0]), n_neighbors)
     lap, mass = robust_laplacian.point_cloud_laplacian(np.asarray(points, dtype=np.float64), n_neighbors=n_neighbors)
     return sp.csr_matrix(lap), sp.csr_matrix(mass)
 

@@ -83,7 +83,8 @@ def test_surface_neighbours_beyond_the_clouds_points_are_refused_before_queuing(
     cloud = r.json()["id"]
     body = problem(client.post("/v1/jobs", json={"cloud_id": cloud, "spec": {"eigen": {
         "method": "surface", "surface_neighbors": 80}}}), 422, "degenerate_input")
-    assert "surface_neighbors = 80" in body["detail"] and "(60)" in body["detail"]
+    assert "take 80 neighbours of every point, but the cloud has only 60 distinct points" in body["detail"]
+    assert "surface_neighbors below 60" in body["detail"]
     r = client.post("/v1/jobs", json={"cloud_id": cloud, "spec": {"eigen": {"method": "surface", "surface_neighbors": 30}}})
     assert r.status_code == 202, r.text  # below the points: queued as usual
     assert client.delete(f"/v1/jobs/{r.json()['id']}").status_code in (200, 204)
