@@ -56,6 +56,7 @@ VARIANTS: dict[str, dict] = {
     "no part merge": {"part_merge": False},
     "no sub-parts": {"sub_parts": False},
     "no coherent-parts clean-up": {"cleanup": False},
+    "small regions kept": {"min_region_points": 0},
     "a given K from the hierarchy": {"fixed_k": "hierarchy"},
     "the paper's Algorithms 1/2 for K = 2, 4": {"algorithm": "paper"},
 }

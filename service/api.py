@@ -918,6 +918,7 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
         "stop_reason": meta["stop_reason"],
         "parts": stats["parts"],
         "cleanup": stats["cleanup"],
+        "small_regions": stats.get("small_regions"),
         "refine": stats.get("refine", {"enabled": False, "applied": False}),
         "thickness": stats.get("thickness", {"enabled": False, "applied": False}),
         "part_merge": stats.get("part_merge", {"enabled": False, "applied": False, "merged": 0}),

@@ -188,6 +188,10 @@ class Segmentation(BaseModel):
     parts: int = Field(ge=0, description="Coherent parts on the points after the clean-up.")
     cleanup: dict = Field(description="The coherent-parts clean-up: enabled, merged_pieces, merged_points, "
                           "min_points, knn, … (docs/method.md §7).")
+    small_regions: dict | None = Field(
+        None, description="Regions of fewer than min_region_points points (none included) merged into the region "
+        "they touch most: min_points, merged (regions), merged_points, merged_nodes (docs/method.md §7); null for "
+        "results stored by an older version.")
     refine: dict = Field(description="Boundaries on creases: enabled, applied (false with a reason when Ω "
                          "encloses nothing and open_shell is 'skip', or 'auto' decided 'skip'), enclosed (whether Ω's "
                          "shell enclosed a solid; when not, open_shell_used and with 'auto' the scatter it was "

@@ -115,6 +115,9 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
     g.add_argument("--cleanup-scope", choices=["islands", "all"], default=s.cleanup_scope,
                    help="clean-up: merge only the stray pieces of a label ('islands'), or every small piece, "
                         "whole small regions included ('all')")
+    g.add_argument("--min-region-points", type=int, default=s.min_region_points,
+                   help="merge a region with fewer points than this (one no point is nearest to included) into "
+                        "the region it touches most; 1 = only regions without points, 0 = keep every region")
     g.add_argument("--no-refine", action="store_true",
                    help="leave the boundaries where the solver put them (no move onto concave creases)")
     g.add_argument("--refine-hops", type=int, default=s.refine_hops,
@@ -217,7 +220,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
                               thickness_measure=a.thickness_measure, open_shell=a.open_shell,
                               open_shell_scatter=a.open_shell_scatter,
-                              cleanup_scope=a.cleanup_scope,
+                              cleanup_scope=a.cleanup_scope, min_region_points=a.min_region_points,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)
 
@@ -433,6 +436,11 @@ def cmd_segment(a) -> int:
     if sp.get("applied") and sp.get("added"):
         n_a = sp["added"]
         coherent += f"; {n_a} part{'' if n_a == 1 else 's'} bounded by concave creases added"
+    sr = seg.stats.get("small_regions") or {}
+    if sr.get("merged"):
+        n_s = sr["merged"]
+        coherent += (f"; {n_s} region{'' if n_s == 1 else 's'} of fewer than {sr['min_points']} points merged "
+                     f"into {'its neighbour' if n_s == 1 else 'their neighbours'}")
     fk = seg.stats.get("fixed_k") or {}
     if fk.get("mode") == "from-auto" and fk.get("fallback") is None:
         coherent += f"; K from the automatic partition of {fk['auto_regions']} region{'' if fk['auto_regions'] == 1 else 's'}"

@@ -533,6 +533,7 @@ def evaluate_model(
         record["auto"] = {
             "metrics": _mean_metrics(rows),
             "regions": int(res.stats["regions_found"]),
+            "region_points": [int(r["points"]) for r in res.regions],
             "parts": int(res.stats["parts"]),
             "segments": int(np.unique(faces_of["auto"]).size),
             "modes": res.modes,

@@ -326,6 +326,16 @@ class SegmentationParams(_Model):
         "stays; 'all' — every piece below the size, whole small regions included.",
     )
     cleanup_knn: int = Field(8, ge=2, le=64, description="k of the k-nearest-neighbour graph of the clean-up.")
+    min_region_points: int = Field(
+        8,
+        ge=0,
+        le=100_000,
+        description="After the clean-up, a region with fewer points than this — one that no point is nearest "
+        "to included — is merged into the region it touches most (on the points' k-nearest-neighbour graph, "
+        "or for a region with no points on Ω's grid graph), in its nodes as in its points, and the regions "
+        "are numbered again.  Such a region is no part a person could see: the default is a point's "
+        "neighbourhood (cleanup_knn).  1 = merge only regions with no points; 0 = keep every region.",
+    )
     refine: bool = Field(
         True,
         description="Boundaries on creases: before the labels go to the points, every boundary between two "
@@ -546,7 +556,7 @@ def stage_key(*parts: str) -> str:
 #: adds (volseg.segment.add_regions_to_k).
 #: segmentation 8: open_shell 'auto' (the new default) takes a shell that encloses nothing as filled
 #: when the points scatter off their surface (volseg.radii.surface_scatter).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "8"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "9"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

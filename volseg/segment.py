@@ -1312,6 +1312,95 @@ def coherent_parts(
     return lab, info
 
 
+def _touching(labels: np.ndarray, graph: tuple[np.ndarray, np.ndarray], region: int, n_labels: int) -> np.ndarray:
+    """Edges of ``graph`` from ``region`` to each other label (both directions counted)."""
+    rows, cols = graph
+    a, b = labels[rows], labels[cols]
+    out = np.concatenate([b[(a == region) & (b != region)], a[(b == region) & (a != region)]])
+    return np.bincount(out, minlength=n_labels)
+
+
+def merge_small_regions(
+    node_labels: np.ndarray,
+    point_labels: np.ndarray,
+    node_graph: tuple[np.ndarray, np.ndarray],
+    point_graph: tuple[np.ndarray, np.ndarray],
+    min_points: int,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Merge every region with fewer than ``min_points`` points into the region it touches most.
+
+    The coherent-parts clean-up (:func:`coherent_parts`, scope ``islands``) keeps a whole
+    small region on purpose — a finger, a table leg — and a region of grid nodes can be
+    nearest to no point at all (a thin layer of Ω between the surface and a cut).  A region
+    of a handful of points, or none, is no part anyone could see, yet it would be listed,
+    numbered and coloured.  Smallest first (ties: fewer nodes, then the lower label), each
+    such region takes the label of the region that shares the most edges of the points'
+    graph with it (ties: the larger region); a region without points, the one sharing the
+    most edges of Ω's grid graph.  Its nodes and its points move together, so the nodes and
+    the points stay one partition.  A region touching no other (a separate part of the cloud
+    that is a region by itself) stays.  The regions are then numbered again by decreasing
+    node count (:func:`_renumber`).
+
+    Parameters
+    ----------
+    node_labels : (n_nodes,) int array
+        Region of every node of Ω, in the numbering of ``node_graph``.
+    point_labels : (n_points,) int array
+        Region of every (distinct) point, in the numbering of ``point_graph``.
+    node_graph, point_graph : (rows, cols)
+        Edges of Ω's grid graph (:func:`grid_graph`) and of the points' graph (:func:`knn_graph`).
+    min_points : int
+        Regions with fewer points are merged (0: none; 1: only those without points).
+
+    Returns
+    -------
+    node_labels, point_labels : int64 arrays
+        Labels 0..R'−1, numbered by decreasing node count.
+    info : dict
+        ``min_points``, ``merged`` (regions merged away), ``merged_points`` and
+        ``merged_nodes`` (the points and nodes those regions held).
+    """
+    nodes = np.asarray(node_labels, dtype=np.int64).copy()
+    points = np.asarray(point_labels, dtype=np.int64).copy()
+    n_labels = int(max(nodes.max(initial=-1), points.max(initial=-1))) + 1
+    original_nodes, original_points = nodes.copy(), points.copy()
+    merged: list[int] = []  # the regions merged away (original labels)
+    kept: set[int] = set()  # small regions that touch no other region
+    while True:
+        point_counts = np.bincount(points, minlength=n_labels)
+        node_counts = np.bincount(nodes, minlength=n_labels)
+        small = [r for r in np.flatnonzero((point_counts + node_counts > 0) & (point_counts < min_points))
+                 if int(r) not in kept]
+        if not small:
+            break
+        region = int(min(small, key=lambda r: (point_counts[r], node_counts[r], r)))
+        weights = _touching(points, point_graph, region, n_labels) if point_counts[region] else None
+        if weights is None or not weights.any():
+            weights = _touching(nodes, node_graph, region, n_labels)
+        if not weights.any():
+            kept.add(region)
+            continue
+        # the most edges; ties: the region with more points, then more nodes, then the lower label
+        touching = np.flatnonzero(weights)
+        into = int(touching[np.lexsort((touching, -node_counts[touching], -point_counts[touching],
+                                        -weights[touching]))[0]])
+        merged.append(region)
+        nodes[nodes == region] = into
+        points[points == region] = into
+    info = {
+        "min_points": int(min_points),
+        "merged": len(merged),
+        "merged_points": int(np.isin(original_points, merged).sum()),
+        "merged_nodes": int(np.isin(original_nodes, merged).sum()),
+    }
+    if merged:
+        nodes, order = _renumber(nodes)
+        remap = np.full(n_labels, -1, dtype=np.int64)
+        remap[order] = np.arange(order.size)
+        points = remap[points]
+    return nodes.astype(np.int64), points, info
+
+
 # --------------------------------------------------------------------------- boundaries on creases
 
 
@@ -1630,6 +1719,8 @@ def add_regions_to_k(
     graph: tuple[np.ndarray, np.ndarray],
     capacities: np.ndarray,
     k: int,
+    node_points: np.ndarray | None = None,
+    min_points: int = 0,
 ) -> tuple[np.ndarray, dict]:
     """Refine a partition towards ``k`` regions with the regions of a deeper one, most concave boundary first.
 
@@ -1642,7 +1733,9 @@ def add_regions_to_k(
     candidate becomes a region of its own, the candidates left in the region it came from are
     measured again (their boundary with the rest of it has lost the edges to the new region),
     and so on until ``k`` regions are there (or none is left).  Every result is a refinement
-    of ``labels``.
+    of ``labels``.  With ``node_points``, a candidate that would leave it or the rest of its
+    region with fewer than ``min_points`` points is none (:func:`merge_small_regions` would
+    merge it away again, and K would not be reached).
 
     Parameters
     ----------
@@ -1656,6 +1749,10 @@ def add_regions_to_k(
         Crease capacity of each edge (:func:`~volseg.creases.crease_capacities`).
     k : int
         Regions wanted.
+    node_points : (n,) int array, optional
+        Points whose nearest node each node is (C order).
+    min_points : int
+        The fewest points a new region and the rest of its region keep (with ``node_points``).
 
     Returns
     -------
@@ -1669,9 +1766,16 @@ def add_regions_to_k(
     deep = np.asarray(deep_labels, dtype=np.int64)
     caps = np.asarray(capacities, dtype=np.float64)
 
+    def enough(out: np.ndarray, region: int, part: np.ndarray) -> bool:
+        if node_points is None:
+            return True
+        inside = int(node_points[part].sum())
+        return inside >= min_points and int(node_points[out == region].sum()) - inside >= min_points
+
     def measured(out: np.ndarray, regions=None) -> dict[tuple[int, int], float]:
         return {(region, d): float(caps[cut].mean())
-                for region, d, _, cut in _deeper_regions_inside(out, deep, graph, regions)}
+                for region, d, part, cut in _deeper_regions_inside(out, deep, graph, regions)
+                if enough(out, region, part)}
 
     out = lab.copy()
     candidates = measured(out)  # (region, deeper id) → mean capacity of its boundary in the region
@@ -1767,6 +1871,11 @@ class _StageContext:
         if knn not in self._graphs:
             self._graphs[knn] = knn_graph(self.points, knn)
         return self._graphs[knn]
+
+    @cached_property
+    def node_points(self) -> np.ndarray:
+        """How many (distinct) points each node of Ω (C order) is the nearest node of."""
+        return np.bincount(self.nearest, minlength=self.omega_index.size)[self.order]
 
     @cached_property
     def node_graph(self) -> tuple[np.ndarray, np.ndarray]:
@@ -2013,15 +2122,34 @@ def _refined(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray) 
     return _refine(ctx, params, _renumber(codes)[0])[0]
 
 
+def _point_labels(ctx: _StageContext, sorted_labels: np.ndarray) -> np.ndarray:
+    """Node labels (C order) → the label of every distinct point (that of its nearest node of Ω)."""
+    node_labels = np.empty_like(sorted_labels)
+    node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
+    return node_labels[ctx.nearest].astype(np.int64)
+
+
+def _merge_small(ctx: _StageContext, params: SegmentationParams, sorted_labels: np.ndarray,
+                 point_labels: np.ndarray | None = None):
+    """:func:`merge_small_regions` with the parameters' ``min_region_points`` on Ω's and the clean-up's
+    graphs; the points' labels are those of their nearest nodes unless given."""
+    if point_labels is None:
+        point_labels = _point_labels(ctx, sorted_labels)
+    return merge_small_regions(sorted_labels, point_labels, ctx.node_graph, ctx.graph(params.cleanup_knn),
+                               params.min_region_points)
+
+
 def _revise(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray, deep: np.ndarray | None = None):
-    """Node codes (C order) → the labels that go to the points: renumbered, refined onto the creases, and
+    """Node codes (C order) → the labels that go to the points: renumbered, refined onto the creases,
     with ``regions='auto'`` part-merged and with the sub-parts added (from ``deep``, the refined deeper
-    partition); the three stats entries."""
+    partition), and without regions of fewer than ``min_region_points`` points (so that the automatic
+    count, from which a given K starts, counts no such region); the four stats entries."""
     sorted_labels, _ = _renumber(codes)
     sorted_labels, refine = _refine(ctx, params, sorted_labels)
     sorted_labels, part_merge = _merge_parts(ctx, params, sorted_labels)
     sorted_labels, sub_parts = _add_sub_parts(ctx, params, sorted_labels, deep)
-    return sorted_labels, refine, part_merge, sub_parts
+    sorted_labels, _, small = _merge_small(ctx, params, sorted_labels)
+    return sorted_labels, refine, part_merge, sub_parts, small
 
 
 def _finish(
@@ -2045,11 +2173,8 @@ def _finish(
     t0 = time.perf_counter()
     if revised is None:
         revised = _revise(ctx, params, codes)
-    sorted_labels, refine, part_merge, sub_parts = revised
-    node_labels = np.empty_like(sorted_labels)
-    node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
-    distinct = node_labels[ctx.nearest].astype(np.int64)
-    n_regions = int(sorted_labels.max()) + 1
+    sorted_labels, refine, part_merge, sub_parts, small_before = revised
+    distinct = _point_labels(ctx, sorted_labels)
     graph = ctx.graph(params.cleanup_knn)
     min_points = int(np.ceil(params.cleanup_fraction * distinct.size))
     if params.cleanup and min_points > 1:
@@ -2061,7 +2186,14 @@ def _finish(
     cleanup["enabled"] = bool(params.cleanup)
     cleanup["knn"] = int(params.cleanup_knn)
     cleanup["scope"] = params.cleanup_scope
-    _, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
+    # the clean-up can leave a region that was scattered in pieces smaller than min_region_points
+    sorted_labels, distinct, small_after = _merge_small(ctx, params, sorted_labels, distinct)
+    small_regions = {key: value + small_after[key] if key != "min_points" else value
+                     for key, value in small_before.items()}
+    node_labels = np.empty_like(sorted_labels)
+    node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
+    n_regions = int(sorted_labels.max()) + 1
+    n_pieces, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
     labels = distinct[ctx.inverse].astype(np.int32)
     t1 = time.perf_counter()
 
@@ -2087,7 +2219,8 @@ def _finish(
         "regions_requested": params.regions,
         "regions_found": n_regions,
         "regions_with_points": int(np.count_nonzero(point_counts)),
-        "parts": int(cleanup["pieces"]),
+        "parts": int(n_pieces),
+        "small_regions": small_regions,
         "algorithm": solve["algorithm"],
         "mode_rms": [float(v) for v in rms],
         "cleanup": cleanup,
@@ -2101,9 +2234,12 @@ def _finish(
     }
     stats["seconds"] = sum(v for key, v in stats.items() if key.startswith("seconds_") and key != "seconds_per_iteration")
     log.info(
-        "segmentation: %d regions, %d parts (%d pieces / %d points merged), %d iterations (%s), %.3f s",
+        "segmentation: %d regions (%d below %d points merged), %d parts (%d pieces / %d points merged), "
+        "%d iterations (%s), %.3f s",
         n_regions,
-        cleanup["pieces"],
+        small_regions["merged"],
+        small_regions["min_points"],
+        n_pieces,
         cleanup["merged_pieces"],
         cleanup["merged_points"],
         solve["iterations"],
@@ -2155,7 +2291,7 @@ def _deep_state(splitter: _RecursiveSplitter, states: list, gains: list, counts:
 
 
 def _fixed_k_from_auto(ctx: _StageContext, splitter: _RecursiveSplitter, automatic: tuple,
-                       deeper: np.ndarray | None, capacities: np.ndarray | None, k: int):
+                       deeper: np.ndarray | None, capacities: np.ndarray | None, k: int, min_points: int = 0):
     """K regions from the automatic partition (``fixed_k='from-auto'``): :func:`_revise`'s tuple and the stats.
 
     ``automatic`` is the automatic partition as :func:`_revise` returned it.  Fewer regions:
@@ -2175,7 +2311,7 @@ def _fixed_k_from_auto(ctx: _StageContext, splitter: _RecursiveSplitter, automat
     if capacities is None or deeper is None:
         info["fallback"] = "no creases to rank the deeper regions by (the shell encloses nothing)"
         return None, info
-    refined, added = add_regions_to_k(labels, deeper, ctx.node_graph, capacities, k)
+    refined, added = add_regions_to_k(labels, deeper, ctx.node_graph, capacities, k, ctx.node_points, min_points)
     if int(refined.max()) + 1 < k:
         info["fallback"] = f"the deeper partition gives {int(refined.max()) + 1} regions, not {k}"
         return None, info
@@ -2285,7 +2421,7 @@ def segment_eigenfunctions_many(
                 reason = "auto"
             elif from_auto:
                 revised, fixed_k = _fixed_k_from_auto(ctx, splitter, automatic[0], deeper, capacities,
-                                                      int(p.regions))
+                                                      int(p.regions), p.min_region_points)
                 merges, s = fixed_k["merged"], automatic[2]
                 reason = "regions"
             if revised is None:  # the hierarchy's own partition at K

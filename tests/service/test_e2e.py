@@ -95,6 +95,8 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     # the dumbbell is one object, sampled without gaps: Ω is one piece
     assert seg["omega_pieces"] == {"pieces": 1, "pieces_as_regions": 1, "largest_fraction": 1.0}
     assert seg["fixed_k"] is None  # Algorithm 1: no recursive splits to reach K by
+    # two balls of some 1500 points each: no region below the size that is merged away
+    assert seg["small_regions"] == {"min_points": 8, "merged": 0, "merged_points": 0, "merged_nodes": 0}
 
 
 def test_a_given_k_is_the_automatic_partition_merged_or_as_it_is(client, dumbbell_cloud, first_job):

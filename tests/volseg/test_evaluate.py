@@ -886,3 +886,43 @@ def test_a_given_k_above_the_automatic_count_without_creases_comes_from_the_hier
     assert main(["segment", str(cloud), "-o", str(tmp_path / "out.ply"), "--regions", str(k + 1),
                  "--algorithm", "recursive", "--k", "8"]) == 0
     assert "K from the hierarchy (no creases" in capsys.readouterr().out
+
+
+def test_no_region_of_the_automatic_partition_is_left_with_fewer_points_than_a_neighbourhood(tmp_path):
+    """PSB Fish 239: before min_region_points, its automatic partition listed seven regions, one that no
+    point was nearest to and one of 2 points (measured with ``min_region_points=0``).  Now every region
+    has at least 8 points, nodes and points carry the same regions, the merge is reported, a given K
+    equal to the automatic count is still the automatic partition itself, and the K of each human
+    segmentation is reached with regions that have points."""
+    from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, _stages, load_models
+
+    model = load_models(shared_path("psb"), ["239"])[0]
+    dens, eig, _ = _stages(model.mesh.vertices, BenchmarkConfig(), StageCache(tmp_path / "cache"))
+    keep = BENCHMARK_SEGMENTATION.model_copy(update={"min_region_points": 0})
+    (before,) = segment_eigenfunctions_many(dens, eig, keep, ["auto"])
+    sizes = sorted(r["points"] for r in before.regions)
+    assert sizes[0] == 0 and 0 < sizes[1] < 8, sizes  # what there was to mend
+    assert before.stats["small_regions"]["merged"] == 0
+    auto, same_k = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, ["auto", len(before.regions) - 2])
+    k = len(auto.regions)
+    assert k == len(before.regions) - 2 and min(r["points"] for r in auto.regions) >= 8
+    assert auto.stats["regions_found"] == k and auto.stats["small_regions"]["merged"] == 2
+    assert auto.stats["small_regions"]["merged_points"] == sizes[0] + sizes[1]
+    counts = np.bincount(auto.labels, minlength=k)
+    assert [r["points"] for r in auto.regions] == counts.tolist() and counts.min() >= 8
+    assert set(np.unique(auto.node_labels)) == set(range(k))
+    nodes = np.bincount(auto.node_labels, minlength=k)
+    assert [r["nodes"] for r in auto.regions] == nodes.tolist() and np.all(np.diff(nodes) <= 0)
+    # every other point keeps its region (up to the numbering): a merge, nothing else
+    moved = np.isin(before.labels, [r["label"] for r in before.regions if r["points"] < 8])
+    pairs = set(zip(before.labels[~moved].tolist(), auto.labels[~moved].tolist()))
+    assert len(pairs) == k and len({a for a, _ in pairs}) == k
+    assert np.array_equal(same_k.labels, auto.labels) and same_k.stats["fixed_k"]["auto_regions"] == k
+    # the K of its human segmentations (7–10): K regions with points each, where the empty region was
+    # one of the K before
+    humans = [7, 8, 9, 10]
+    old = segment_eigenfunctions_many(dens, eig, keep, humans)
+    assert min(r["points"] for r in old[0].regions) == 0 and np.unique(old[0].labels).size == 6
+    for want, res in zip(humans, segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, humans)):
+        assert np.unique(res.labels).size == want == res.stats["regions_found"], want
+        assert min(r["points"] for r in res.regions) >= 8 and res.stats["small_regions"]["merged"] == 2

@@ -361,6 +361,43 @@ def test_renumber_largest_first_and_drops_empty():
     assert order.tolist() == [3, 0, 1]
 
 
+def _chain_graph(n: int, breaks=()) -> tuple[np.ndarray, np.ndarray]:
+    """Edges i–(i+1) of a chain of n vertices, except after the vertices in ``breaks``."""
+    i = np.array([v for v in range(n - 1) if v not in breaks], dtype=np.int64)
+    return i, i + 1
+
+
+def test_small_regions_merge_into_the_region_they_touch_most_nodes_and_points_alike():
+    """A chain of 40 nodes (one point on each node, except the empty region's): A (0–14), B (15–17,
+    3 points, between A and C, touching C by three point edges and A by one), E (18–19, nodes no
+    point is nearest to), C (20–34), and F (35–39, 5 points cut off from the rest of the chain)."""
+    nodes = np.array([0] * 15 + [1] * 3 + [2] * 2 + [3] * 15 + [4] * 5)
+    node_graph = _chain_graph(40, breaks=(34,))
+    # the points: those of nodes 0..17, 20..39 (E has none); B's three points are joined to C's
+    # first point by point-graph edges, and to A's last once
+    point_node = np.array([v for v in range(40) if v not in (18, 19)])
+    points = nodes[point_node]
+    where = {v: i for i, v in enumerate(point_node)}
+    rows, cols = _chain_graph(point_node.size, breaks=(where[17], where[34]))
+    extra_rows = np.array([where[15], where[16], where[17]])
+    extra_cols = np.array([where[20], where[20], where[21]])
+    point_graph = (np.concatenate([rows, extra_rows]), np.concatenate([cols, extra_cols]))
+    new_nodes, new_points, info = S.merge_small_regions(nodes, points, node_graph, point_graph, min_points=8)
+    # E (no points) into C, the larger of its two neighbours; B (3 points) into C, which it touches by
+    # three point edges against A's one; C is now the largest region and F stays (it touches nothing)
+    expected_nodes = np.array([1] * 15 + [0] * 20 + [2] * 5)
+    assert new_nodes.tolist() == expected_nodes.tolist()
+    assert new_points.tolist() == expected_nodes[point_node].tolist()  # the points moved with their nodes
+    assert info == {"min_points": 8, "merged": 2, "merged_points": 3, "merged_nodes": 5}
+    # F (5 points) touches nothing: it stays.  1 merges only the empty region, which touches B and C
+    # by one grid edge each: into the larger, C
+    only_empty, _, info1 = S.merge_small_regions(nodes, points, node_graph, point_graph, min_points=1)
+    assert only_empty.tolist() == [1] * 15 + [3] * 3 + [0] * 17 + [2] * 5
+    assert info1 == {"min_points": 1, "merged": 1, "merged_points": 0, "merged_nodes": 2}
+    same, same_points, info0 = S.merge_small_regions(nodes, points, node_graph, point_graph, min_points=0)
+    assert np.array_equal(same, nodes) and np.array_equal(same_points, points) and info0["merged"] == 0
+
+
 # --------------------------------------------------------------------------- the pipeline stage
 
 
@@ -870,6 +907,24 @@ def test_a_given_k_measures_the_candidates_again_after_each_region_it_adds():
     four, info = S.add_regions_to_k(auto, deep, graph, capacities, 4)
     assert info["added"] == 3 and all(np.unique(four[deep == d]).size == 1 for d in range(4))
     assert np.unique(four).size == 4
+    # with points on the nodes: D2 is nearest to 3 points, too few for a region of its own at 8, so D1
+    # (0.4, its edges to D0 and D2) goes first, then D3 (0.5); D2 is never made a region
+    node_points = np.array([10] * 6 + [5, 5, 1, 2, 4, 4])
+    two, info = S.add_regions_to_k(auto, deep, graph, capacities, 2, node_points, min_points=8)
+    assert info == {"added": 1, "candidates": 2}
+    assert np.unique(two[6:8]).size == 1 and np.all(two[:6] != two[6]) and np.all(two[8:] != two[6])
+    three, info = S.add_regions_to_k(auto, deep, graph, capacities, 3, node_points, min_points=8)
+    assert info["added"] == 2 and np.unique(three).size == 3 and three[8] == three[9] == three[0]
+    assert three[10] == three[11] and three[10] not in (three[0], three[6])
+    _, info = S.add_regions_to_k(auto, deep, graph, capacities, 4, node_points, min_points=8)
+    assert info["added"] == 2  # K = 4 would need D2
+    # a region that would leave too few points in the rest of its region is no candidate either: D3
+    # holding 80 of the 99 points leaves 19
+    heavy = np.array([1] * 6 + [5, 5, 1, 2, 40, 40])
+    _, info = S.add_regions_to_k(auto, deep, graph, capacities, 2, heavy, min_points=19)
+    assert info == {"added": 1, "candidates": 1}
+    _, info = S.add_regions_to_k(auto, deep, graph, capacities, 2, heavy, min_points=20)
+    assert info == {"added": 0, "candidates": 0}
 
 
 def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_values(dumbbell_pipeline):
