@@ -128,3 +128,32 @@ def test_segment_says_when_an_open_shell_is_taken_as_filled(tmp_path):
                 "--open-shell", "skip")
     assert r.returncode == 0, r.stderr
     assert "(no thickness: the shell encloses nothing (open_shell = 'skip'))" in r.stdout, r.stdout
+
+
+def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path):
+    """The Stanford bunny at its second resolution (``../shared/data``): the automatic partition had a
+    region of 1 point (and 15 points the smallest other); now every label of the PLY that plyfile reads
+    back holds at least 8 points, the summary line says one region was merged, and with
+    ``--min-region-points 0`` the 1-point region is back."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
+    conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conftest)
+    bunny = conftest.shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
+    out = tmp_path / "bunny.ply"
+    eig = tmp_path / "eig"
+    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "auto", "--eigen-out", str(eig))
+    assert r.returncode == 0, r.stderr
+    assert "1 region of fewer than 8 points merged into its neighbour" in r.stdout, r.stdout
+    labels = np.asarray(plyfile.PlyData.read(str(out))["vertex"]["label"])
+    counts = np.bincount(labels)
+    assert labels.size == read_cloud(bunny).points.shape[0] and counts.min() >= 8
+    assert f"{counts.size} regions (" in r.stdout
+    kept = tmp_path / "kept.ply"
+    r = _volseg("segment", str(bunny), "-o", str(kept), "--regions", "auto", "--min-region-points", "0",
+                "--eigen-dir", str(eig))
+    assert r.returncode == 0, r.stderr
+    assert "merged into" not in r.stdout, r.stdout
+    old = np.bincount(np.asarray(plyfile.PlyData.read(str(kept))["vertex"]["label"]))
+    assert old.size == counts.size + 1 and old.min() == 1
