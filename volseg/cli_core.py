@@ -378,7 +378,8 @@ def cmd_segment(a) -> int:
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
         seg_params = segment_params(a)
-        if a.labels and Path(a.labels).suffix.lower().lstrip(".") not in LABEL_FORMATS:
+        label_format = Path(a.labels).suffix.lstrip(".").lower() if a.labels else None
+        if a.labels and label_format not in LABEL_FORMATS:
             # the suffix picks the format: a labels.txt used to receive NPY bytes without a word
             raise VolsegError(f"--labels {a.labels}: the suffix picks the format, one of .npy, .json or .csv",
                               code="bad_output")
@@ -403,7 +404,7 @@ def cmd_segment(a) -> int:
         try:
             write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
             if a.labels:
-                write_labels(a.labels, seg.labels, Path(a.labels).suffix.lstrip(".").lower())
+                write_labels(a.labels, seg.labels, label_format)
             if a.eigen_out and not a.eigen_dir:
                 write_eigen_outputs(Path(a.eigen_out), dens, eig)
         except OSError as exc:  # the disk filled up, a name in the way

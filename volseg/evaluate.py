@@ -1005,10 +1005,10 @@ def _read_results(paths: Sequence[str], table: bool = False) -> list[dict]:
 
     ``table``: also what :func:`result_table` reads (the configuration and the summary).
     """
+    needs = {"models": list} | ({"config": dict, "summary": dict} if table else {})
     results = []
     for path in paths:
         doc = json.loads(Path(path).read_text())
-        needs = {"models": list} | ({"config": dict, "summary": dict} if table else {})
         wrong = [key for key, kind in needs.items() if not isinstance(doc, dict) or not isinstance(doc.get(key), kind)]
         if wrong or (table and "method" not in doc["config"]):
             raise ValueError(f"{path} is not a `volseg evaluate -o` result (no {', '.join(wrong) or 'config.method'})")

@@ -330,11 +330,13 @@ class SegmentationParams(_Model):
         8,
         ge=0,
         le=100_000,
-        description="After the clean-up, a region with fewer points than this — one that no point is nearest "
-        "to included — is merged into the region it touches most (on the points' k-nearest-neighbour graph, "
-        "or for a region with no points on Ω's grid graph), in its nodes as in its points, and the regions "
-        "are numbered again.  Such a region is no part a person could see: the default is a point's "
-        "neighbourhood (cleanup_knn).  1 = merge only regions with no points; 0 = keep every region.",
+        description="A region with fewer points than this — one that no point is nearest to included — is "
+        "merged into the region it touches most (on the points' k-nearest-neighbour graph, or for a region "
+        "with no points on Ω's grid graph), in its nodes as in its points, and the regions are numbered "
+        "again; before the points are labelled and once more after the clean-up.  A given K above the "
+        "automatic count makes no such region.  Such a region is no part a person could see: the default, "
+        "8, is a point's neighbourhood (cleanup_knn's default).  1 = merge only regions with no points; "
+        "0 = keep every region.",
     )
     refine: bool = Field(
         True,

@@ -2122,11 +2122,16 @@ def _refined(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray) 
     return _refine(ctx, params, _renumber(codes)[0])[0]
 
 
+def _in_eigen_order(ctx: _StageContext, sorted_labels: np.ndarray) -> np.ndarray:
+    """Node labels (C order) → the same labels in the order of ``eig.omega_index``."""
+    node_labels = np.empty_like(sorted_labels)
+    node_labels[ctx.order] = sorted_labels
+    return node_labels
+
+
 def _point_labels(ctx: _StageContext, sorted_labels: np.ndarray) -> np.ndarray:
     """Node labels (C order) → the label of every distinct point (that of its nearest node of Ω)."""
-    node_labels = np.empty_like(sorted_labels)
-    node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
-    return node_labels[ctx.nearest].astype(np.int64)
+    return _in_eigen_order(ctx, sorted_labels)[ctx.nearest].astype(np.int64)
 
 
 def _merge_small(ctx: _StageContext, params: SegmentationParams, sorted_labels: np.ndarray,
@@ -2190,8 +2195,7 @@ def _finish(
     sorted_labels, distinct, small_after = _merge_small(ctx, params, sorted_labels, distinct)
     small_regions = {key: value + small_after[key] if key != "min_points" else value
                      for key, value in small_before.items()}
-    node_labels = np.empty_like(sorted_labels)
-    node_labels[ctx.order] = sorted_labels  # back to the order of eig.omega_index
+    node_labels = _in_eigen_order(ctx, sorted_labels)
     n_regions = int(sorted_labels.max()) + 1
     n_pieces, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
     labels = distinct[ctx.inverse].astype(np.int32)

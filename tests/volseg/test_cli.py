@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -11,6 +12,14 @@ import numpy as np
 import plyfile
 
 from volseg.io import read_cloud
+
+try:
+    from tests.conftest import shared_path
+except ImportError:  # pragma: no cover - depends on how pytest was started
+    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
+    _conftest = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(_conftest)
+    shared_path = _conftest.shared_path
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "samples" / "dumbbell.ply"
@@ -135,12 +144,7 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     region of 1 point (and 15 points the smallest other); now every label of the PLY that plyfile reads
     back holds at least 8 points, the summary line says one region was merged, and with
     ``--min-region-points 0`` the 1-point region is back."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
-    conftest = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(conftest)
-    bunny = conftest.shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
+    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
     out = tmp_path / "bunny.ply"
     eig = tmp_path / "eig"
     r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "auto", "--eigen-out", str(eig))
