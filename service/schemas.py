@@ -215,7 +215,9 @@ class Segmentation(BaseModel):
         "Algorithms 1/2, and for results stored by an older version): mode ('from-auto': from the automatic "
         "partition; 'hierarchy': the hierarchy's partition at K), auto_regions (the automatic count), merged "
         "(its regions merged to reach a lower K), added (regions of the deeper partition made to reach a "
-        "higher K), fallback (why the hierarchy's partition was taken instead, or null) (docs/method.md §6).")
+        "higher K), fallback (why the hierarchy's partition was taken instead, or null), final_splits (regions "
+        "split back at the end, where the clean-up and the merge of small regions had left fewer than K) "
+        "(docs/method.md §6).")
     omega_pieces: dict | None = Field(
         None, description="The connected pieces of Ω: pieces, pieces_as_regions (those of at least "
         "min_region_fraction of its nodes: recursive splits start from them, so no region spans two), "

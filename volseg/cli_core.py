@@ -451,6 +451,9 @@ def cmd_segment(a) -> int:
             coherent += f" ({fk['added']} deeper added)"
     elif fk.get("fallback"):
         coherent += f"; K from the hierarchy ({fk['fallback']})"
+    if fk.get("final_splits"):
+        n_f = fk["final_splits"]
+        coherent += f"; {n_f} region{'' if n_f == 1 else 's'} split back to reach K"
     op = seg.stats.get("omega_pieces") or {}
     if op.get("pieces_as_regions", 1) > 1:
         coherent += f"; Ω in {op['pieces_as_regions']} separate pieces (gaps in the sampling?)"

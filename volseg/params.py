@@ -558,7 +558,7 @@ def stage_key(*parts: str) -> str:
 #: adds (volseg.segment.add_regions_to_k).
 #: segmentation 8: open_shell 'auto' (the new default) takes a shell that encloses nothing as filled
 #: when the points scatter off their surface (volseg.radii.surface_scatter).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "9"}
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "10"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

@@ -1114,6 +1114,10 @@ class _RecursiveSplitter:
     def run(self, target: int, auto: bool, max_regions: int, threshold: float, progress: Progress | None = None):
         """Split until ``target`` regions, and with ``auto`` until the gain rule stops.
 
+        Below ``target`` the best split is taken even where it raises the energy (a negative
+        gain); the splitting stops short of ``target`` only where no region can be split into
+        parts of ``min_region_fraction`` of Ω.
+
         Returns
         -------
         states : list of (n,) int64 arrays
@@ -1141,7 +1145,9 @@ class _RecursiveSplitter:
                 auto_state = len(states) - 1
                 if n_regions >= target:
                     break
-            if best is None or best.gain <= 0:
+            # below a given K the best split is taken even where it raises the energy (a cut that costs
+            # more than it fits): the caller asked for K regions, and the energy only orders the splits
+            if best is None or (best.gain <= 0 and n_regions >= target):
                 break
             del self.regions[best_r]
             self._candidates.pop(best_r, None)
@@ -1399,6 +1405,112 @@ def merge_small_regions(
         remap[order] = np.arange(order.size)
         points = remap[points]
     return nodes.astype(np.int64), points, info
+
+
+def _largest_piece(nodes: np.ndarray, graph: tuple[np.ndarray, np.ndarray], n: int) -> np.ndarray:
+    """The largest connected piece of the node set ``nodes`` on ``graph`` (``n`` nodes in all); sorted."""
+    from scipy.sparse.csgraph import connected_components
+
+    inside = np.zeros(n, dtype=bool)
+    inside[nodes] = True
+    rows, cols = graph
+    keep = inside[rows] & inside[cols]
+    local = np.full(n, -1, dtype=np.int64)
+    local[nodes] = np.arange(nodes.size)
+    adj = sp.coo_matrix((np.ones(int(keep.sum())), (local[rows[keep]], local[cols[keep]])),
+                        shape=(nodes.size, nodes.size))
+    _, piece = connected_components(adj, directed=False)
+    return np.sort(nodes[piece == np.argmax(np.bincount(piece))])
+
+
+def split_regions_to_k(
+    node_labels: np.ndarray,
+    point_labels: np.ndarray,
+    point_nodes: np.ndarray,
+    feats: np.ndarray,
+    node_graph: tuple[np.ndarray, np.ndarray],
+    k: int,
+    min_points: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Split regions until there are ``k`` of at least ``min_points`` points each, where the points allow it.
+
+    A given K can come out short after the stages that follow the splits: the clean-up
+    (:func:`coherent_parts`) can scatter a small region's points into its neighbours, and
+    :func:`merge_small_regions` then merges what is left of it; and regions of nodes that
+    few points are nearest to (a layer of Ω beside the surface) are merged away the same
+    way.  A user who asked for K regions gets them: while there are fewer, the region of
+    the largest data term (Σ ‖F − mean‖² over its nodes, the term the splits lower) among
+    those with at least ``2 × min_points`` points is cut by the best two-means cut along
+    the principal axis of its features (:func:`_principal_split`, the splits' own start),
+    and the largest connected piece of one side (on Ω's grid graph; the side of the larger
+    projection is tried first) becomes a new region — if it and the rest of the region
+    both keep at least ``min_points`` points.  A region that cannot be cut so is passed
+    over for the next one; when none can, fewer than ``k`` regions are returned.  The
+    points of the region go with their nearest node; points the clean-up gave to the
+    region from elsewhere stay in it.
+
+    Parameters
+    ----------
+    node_labels : (n,) int array
+        Region of every node of Ω (0..R−1), in the numbering of ``node_graph``.
+    point_labels : (p,) int array
+        Region of every (distinct) point.
+    point_nodes : (p,) int array
+        The nearest node of Ω of every point, in the numbering of ``node_graph``.
+    feats : (n, d) float array
+        The features the regions were split by (eigenfunctions, and the thickness channel).
+    node_graph : (rows, cols)
+        :func:`grid_graph` of Ω.
+    k : int
+        The number of regions wanted.
+    min_points : int
+        The fewest points a region may keep (``min_region_points``; at least 1 is used).
+
+    Returns
+    -------
+    node_labels, point_labels : int64 arrays
+        Labels 0..R'−1 (R' ≤ k), numbered by decreasing node count as :func:`_renumber` does.
+    added : int
+        Regions added (R' − R).
+    """
+    nodes = np.asarray(node_labels, dtype=np.int64).copy()
+    points = np.asarray(point_labels, dtype=np.int64).copy()
+    point_nodes = np.asarray(point_nodes, dtype=np.int64)
+    n = nodes.size
+    least = max(int(min_points), 1)
+    regions = int(max(nodes.max(initial=-1), points.max(initial=-1))) + 1
+    added = 0
+    while regions < k:
+        point_counts = np.bincount(points, minlength=regions)
+        data = [_sse(feats[nodes == r]) for r in range(regions)]
+        new = None
+        for r in sorted(range(regions), key=lambda r: (-data[r], r)):
+            if point_counts[r] < 2 * least:
+                continue
+            members = np.flatnonzero(nodes == r)
+            side = _principal_split(feats[members])
+            for s in (0, 1):
+                if not np.any(side == s) or np.all(side == s):
+                    continue
+                piece = _largest_piece(members[side == s], node_graph, n)
+                moved = (points == r) & np.isin(point_nodes, piece)
+                if least <= np.count_nonzero(moved) <= point_counts[r] - least:
+                    new = (piece, moved)
+                    break
+            if new is not None:
+                break
+        if new is None:
+            break
+        nodes[new[0]] = regions
+        points[new[1]] = regions
+        regions += 1
+        added += 1
+    if added:
+        nodes, order = _renumber(nodes)
+        remap = np.full(regions, -1, dtype=np.int64)
+        remap[order] = np.arange(order.size)
+        points = remap[points]
+    return nodes.astype(np.int64), points, added
 
 
 # --------------------------------------------------------------------------- boundaries on creases
@@ -1878,6 +1990,13 @@ class _StageContext:
         return np.bincount(self.nearest, minlength=self.omega_index.size)[self.order]
 
     @cached_property
+    def point_nodes(self) -> np.ndarray:
+        """The nearest node of Ω of every (distinct) point, as a position in C order."""
+        position = np.empty_like(self.order)
+        position[self.order] = np.arange(self.order.size)
+        return position[self.nearest]
+
+    @cached_property
     def node_graph(self) -> tuple[np.ndarray, np.ndarray]:
         """:func:`grid_graph` of Ω (C order of the nodes)."""
         return grid_graph(self.mask)
@@ -2193,6 +2312,14 @@ def _finish(
     cleanup["scope"] = params.cleanup_scope
     # the clean-up can leave a region that was scattered in pieces smaller than min_region_points
     sorted_labels, distinct, small_after = _merge_small(ctx, params, sorted_labels, distinct)
+    if solve["algorithm"] == "recursive" and params.regions != "auto":
+        final_splits = 0
+        if sorted_labels.max() + 1 < params.regions:
+            # what the clean-up and the merge of small regions took from a given K, split back
+            sorted_labels, distinct, final_splits = split_regions_to_k(
+                sorted_labels, distinct, ctx.point_nodes, feats, ctx.node_graph, int(params.regions),
+                params.min_region_points)
+        solve = dict(solve, fixed_k=dict(solve.get("fixed_k") or {}, final_splits=final_splits))
     small_regions = {key: value + small_after[key] if key != "min_points" else value
                      for key, value in small_before.items()}
     node_labels = _in_eigen_order(ctx, sorted_labels)

@@ -116,12 +116,13 @@ def test_a_given_k_is_the_automatic_partition_merged_or_as_it_is(client, dumbbel
     assert k >= 3 and auto_seg["fixed_k"] is None and auto_seg["stop_reason"] == "auto"
     same, same_seg = run({"regions": k, "algorithm": "recursive"})
     assert np.array_equal(same, auto) and same_seg["stop_reason"] == "regions"
-    assert same_seg["fixed_k"] == {"mode": "from-auto", "auto_regions": k, "merged": 0, "added": 0, "fallback": None}
+    assert same_seg["fixed_k"] == {"mode": "from-auto", "auto_regions": k, "merged": 0, "added": 0, "fallback": None,
+                                 "final_splits": 0}
     fewer, fewer_seg = run({"regions": k - 1, "algorithm": "recursive"})
     assert np.unique(fewer).size == k - 1 and fewer_seg["fixed_k"]["merged"] == 1
     assert all(np.unique(fewer[auto == r]).size == 1 for r in range(k))  # every automatic region kept whole
     _, old_seg = run({"regions": k, "algorithm": "recursive", "fixed_k": "hierarchy"})
-    assert old_seg["fixed_k"] == {"mode": "hierarchy"}
+    assert old_seg["fixed_k"] == {"mode": "hierarchy", "final_splits": 0}
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

@@ -143,7 +143,7 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     """The Stanford bunny at its second resolution (``../shared/data``): the automatic partition had a
     region of 1 point (and 15 points the smallest other); now every label of the PLY that plyfile reads
     back holds at least 8 points, the summary line says one region was merged, and with
-    ``--min-region-points 0`` the 1-point region is back."""
+    ``--min-region-points 0`` the 1-point region is back; ``--regions 64`` gives 64 such labels."""
     bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
     out = tmp_path / "bunny.ply"
     eig = tmp_path / "eig"
@@ -161,3 +161,11 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     assert "merged into" not in r.stdout, r.stdout
     old = np.bincount(np.asarray(plyfile.PlyData.read(str(kept))["vertex"]["label"]))
     assert old.size == counts.size + 1 and old.min() == 1
+    # the largest K: the deeper partition gives 54 regions, the hierarchy's 64 hold 8 of fewer than
+    # 8 points, which are merged and split back — 64 labels in the PLY, none of fewer than 8 points
+    most = tmp_path / "most.ply"
+    r = _volseg("segment", str(bunny), "-o", str(most), "--regions", "64", "--eigen-dir", str(eig))
+    assert r.returncode == 0, r.stderr
+    assert "8 regions split back to reach K" in r.stdout, r.stdout
+    many = np.bincount(np.asarray(plyfile.PlyData.read(str(most))["vertex"]["label"]))
+    assert many.size == 64 and many.min() >= 8

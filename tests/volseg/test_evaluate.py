@@ -837,12 +837,15 @@ def test_a_given_k_comes_from_the_automatic_partition(tmp_path):
     assert np.array_equal(six.node_labels, auto.node_labels) and np.array_equal(six.labels, auto.labels)
     assert np.unique(five.node_labels).size == 5 and set(regions_of(np.asarray(five.node_labels), a)) == {1}
     assert np.unique(eight.node_labels).size == 8 and set(regions_of(a, np.asarray(eight.node_labels))) == {1}
-    assert five.stats["fixed_k"] == {"mode": "from-auto", "auto_regions": 6, "merged": 1, "added": 0, "fallback": None}
+    assert five.stats["fixed_k"] == {"mode": "from-auto", "auto_regions": 6, "merged": 1, "added": 0, "fallback": None,
+                                   "final_splits": 0}
     assert eight.stats["fixed_k"]["added"] == 2 and eight.stop_reason == "regions"
     old = BENCHMARK_SEGMENTATION.model_copy(update={"fixed_k": "hierarchy"})
     hierarchy = dict(zip((5, 6, 8), segment_eigenfunctions_many(dens, eig, old, [5, 6, 8])))
     assert not np.array_equal(hierarchy[6].node_labels, auto.node_labels)
-    assert hierarchy[6].stats["fixed_k"] == {"mode": "hierarchy"}
+    # the hierarchy's 6 regions hold one of fewer than 8 points, merged away and split back
+    assert hierarchy[6].stats["fixed_k"] == {"mode": "hierarchy", "final_splits": 1}
+    assert hierarchy[6].stats["small_regions"]["merged"] == 1 and np.unique(hierarchy[6].labels).size == 6
     context = MeshMetricsContext(model.mesh)
     scores = {"from-auto": [], "hierarchy": []}
     ours = {5: five, 6: six, 8: eight}
@@ -926,3 +929,28 @@ def test_no_region_of_the_automatic_partition_is_left_with_fewer_points_than_a_n
     for want, res in zip(humans, segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, humans)):
         assert np.unique(res.labels).size == want == res.stats["regions_found"], want
         assert min(r["points"] for r in res.regions) >= 8 and res.stats["small_regions"]["merged"] == 2
+
+
+def test_every_k_of_the_human_segmentations_of_ant_83_is_reached_with_regions_of_points(tmp_path):
+    """PSB Ant 83: four of its human segmentations' K (11, 17, 25, 48) came out one to fifteen regions
+    short — the clean-up scattered a region and the merge of small regions took what was left, and at
+    K = 48 the deeper partition and the hierarchy (which stopped where a split would raise the
+    energy) ran out of splits.  Now the hierarchy splits on to a given K, and what the last two stages
+    take is split back: exactly K regions, each of at least 8 points, the nodes carrying the same
+    regions as the points."""
+    from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, _stages, load_models
+
+    model = load_models(shared_path("psb"), ["83"])[0]
+    dens, eig, _ = _stages(model.mesh.vertices, BenchmarkConfig(), StageCache(tmp_path / "cache"))
+    wanted = [11, 17, 25, 48]
+    results = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, wanted)
+    for k, res in zip(wanted, results):
+        counts = np.bincount(res.labels, minlength=k)
+        assert res.stats["regions_found"] == k == counts.size, (k, counts.size)
+        assert counts.min() >= 8 and [r["points"] for r in res.regions] == counts.tolist()
+        assert set(np.unique(res.node_labels)) == set(range(k))
+        assert [r["nodes"] for r in res.regions] == np.bincount(res.node_labels, minlength=k).tolist()
+    # the splits reached K (at 48 too), so what is split back is what the merge of small regions took
+    splits = {k: res.stats["fixed_k"]["final_splits"] for k, res in zip(wanted, results)}
+    merged = {k: res.stats["small_regions"]["merged"] for k, res in zip(wanted, results)}
+    assert splits == merged and splits[11] == 1 and splits[48] > 1, (splits, merged)

@@ -398,6 +398,35 @@ def test_small_regions_merge_into_the_region_they_touch_most_nodes_and_points_al
     assert np.array_equal(same, nodes) and np.array_equal(same_points, points) and info0["merged"] == 0
 
 
+def test_regions_are_split_back_to_a_given_k_by_their_features_one_connected_piece_at_a_time():
+    """A chain of 30 nodes, one point on each: region 0 (nodes 0–19) has the feature 1 on nodes 0–3
+    and 13–19 and 0 between, region 1 (20–29) has 0.3 on 20–24 and 0.5 on 25–29; one more point,
+    nearest to node 15, was given to region 1 (as the clean-up does).  Region 0 has the larger data
+    term (4.95 against 0.1), its two-means cut puts the nodes of value 1 on one side — two pieces —
+    and the larger piece (13–19) becomes the new region; the point given to region 1 stays there."""
+    nodes = np.array([0] * 20 + [1] * 10)
+    feats = np.array([1.0] * 4 + [0.0] * 9 + [1.0] * 7 + [0.3] * 5 + [0.5] * 5)[:, None]
+    graph = _chain_graph(30)
+    point_nodes = np.concatenate([np.arange(30), [15]])
+    points = np.concatenate([nodes, [1]])
+    three_nodes, three_points, added = S.split_regions_to_k(nodes, points, point_nodes, feats, graph, 3, 3)
+    expected = np.array([0] * 13 + [2] * 7 + [1] * 10)  # numbered by node count: 13, 10, 7
+    assert added == 1 and three_nodes.tolist() == expected.tolist()
+    assert three_points.tolist() == expected.tolist() + [1]
+    # K = 4: the rest of region 0 (nodes 0–12, feature 1 on 0–3) has the largest data term (2.77)
+    four_nodes, four_points, added = S.split_regions_to_k(nodes, points, point_nodes, feats, graph, 4, 3)
+    expected = np.array([3] * 4 + [1] * 9 + [2] * 7 + [0] * 10)
+    assert added == 2 and four_nodes.tolist() == expected.tolist()
+    assert four_points.tolist() == expected.tolist() + [0]
+    # with 6 points at least, nodes 0–3 (4 points) cannot be a region, nor can the 4 points left if
+    # nodes 4–12 went, and the other two regions have fewer than 12 points: three regions, one short
+    short_nodes, _, added = S.split_regions_to_k(nodes, points, point_nodes, feats, graph, 4, 6)
+    assert added == 1 and short_nodes.tolist() == three_nodes.tolist()
+    # K reached already: nothing changes
+    same, same_points, added = S.split_regions_to_k(nodes, points, point_nodes, feats, graph, 2, 3)
+    assert added == 0 and np.array_equal(same, nodes) and np.array_equal(same_points, points)
+
+
 # --------------------------------------------------------------------------- the pipeline stage
 
 
