@@ -1400,27 +1400,24 @@ def merge_small_regions(
         "merged_nodes": int(np.isin(original_nodes, merged).sum()),
     }
     if merged:
-        nodes, order = _renumber(nodes)
-        remap = np.full(n_labels, -1, dtype=np.int64)
-        remap[order] = np.arange(order.size)
-        points = remap[points]
+        nodes, points = _renumber_with_points(nodes, points, n_labels)
     return nodes.astype(np.int64), points, info
+
+
+def _renumber_with_points(nodes: np.ndarray, points: np.ndarray, n_labels: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_renumber` of the node labels, and the same new numbers for the points' labels (< ``n_labels``)."""
+    nodes, order = _renumber(nodes)
+    remap = np.full(n_labels, -1, dtype=np.int64)
+    remap[order] = np.arange(order.size)
+    return nodes, remap[points]
 
 
 def _largest_piece(nodes: np.ndarray, graph: tuple[np.ndarray, np.ndarray], n: int) -> np.ndarray:
     """The largest connected piece of the node set ``nodes`` on ``graph`` (``n`` nodes in all); sorted."""
-    from scipy.sparse.csgraph import connected_components
-
     inside = np.zeros(n, dtype=bool)
     inside[nodes] = True
-    rows, cols = graph
-    keep = inside[rows] & inside[cols]
-    local = np.full(n, -1, dtype=np.int64)
-    local[nodes] = np.arange(nodes.size)
-    adj = sp.coo_matrix((np.ones(int(keep.sum())), (local[rows[keep]], local[cols[keep]])),
-                        shape=(nodes.size, nodes.size))
-    _, piece = connected_components(adj, directed=False)
-    return np.sort(nodes[piece == np.argmax(np.bincount(piece))])
+    _, piece = _pieces_of_labels(n, graph[0], graph[1], inside)  # no edge joins the set to the rest
+    return np.sort(nodes[piece[nodes] == np.argmax(np.bincount(piece[nodes]))])
 
 
 def split_regions_to_k(
@@ -1506,10 +1503,7 @@ def split_regions_to_k(
         regions += 1
         added += 1
     if added:
-        nodes, order = _renumber(nodes)
-        remap = np.full(regions, -1, dtype=np.int64)
-        remap[order] = np.arange(order.size)
-        points = remap[points]
+        nodes, points = _renumber_with_points(nodes, points, regions)
     return nodes.astype(np.int64), points, added
 
 
