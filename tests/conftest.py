@@ -1,42 +1,32 @@
 """Shared fixtures: where the shared data lives, small generated shapes.
 
-It also loads ``tests/live.py`` (the live-process helpers) as the module ``volseg_test_live``,
-so that the service and worker tests share one copy (``import volseg_test_live as live``;
-pytest runs with ``--import-mode=importlib``, where ``tests/`` is not a package).
+It also loads two helper files as modules, so that every test module shares one copy of each
+(pytest runs with ``--import-mode=importlib``, where ``tests/`` is not a package):
+``tests/live.py`` (the live-process helpers) as ``volseg_test_live`` (``import volseg_test_live as
+live``), and ``tests/shared_data.py`` as ``volseg_test_shared_data`` (``from volseg_test_shared_data
+import shared_path``).
 """
 
 from __future__ import annotations
 
 import importlib.util
-import os
 import sys
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-def _load_live():
-    name = "volseg_test_live"
+def _load_helper(name: str, filename: str):
     if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parent / "live.py")
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parent / filename)
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod
         spec.loader.exec_module(mod)
     return sys.modules[name]
 
 
-_load_live()
-SHARED_DATA = Path(os.environ.get("VOLSEG_SHARED_DATA", REPO.parent / "shared" / "data"))
-
-
-def shared_path(*parts: str) -> Path:
-    """Path under ../shared/data; skips the calling test with a clear message if absent."""
-    p = SHARED_DATA.joinpath(*parts)
-    if not p.exists():
-        pytest.skip(f"shared test data not found: {p} (set VOLSEG_SHARED_DATA or check out ../shared/data)")
-    return p
+_load_helper("volseg_test_live", "live.py")
+SHARED_DATA = _load_helper("volseg_test_shared_data", "shared_data.py").SHARED_DATA
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -13,13 +12,8 @@ import plyfile
 
 from volseg.io import read_cloud
 
-try:
-    from tests.conftest import shared_path
-except ImportError:  # pragma: no cover - depends on how pytest was started
-    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
-    _conftest = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(_conftest)
-    shared_path = _conftest.shared_path
+from volseg_test_shared_data import shared_path
+
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "samples" / "dumbbell.ply"

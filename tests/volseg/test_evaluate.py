@@ -9,7 +9,6 @@ skip when ``../shared/data/psb`` is absent.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 from pathlib import Path
 
@@ -22,13 +21,8 @@ from volseg.params import EigenParams, GridParams, SegmentationParams, Spec
 from volseg.pipeline import compute_density, compute_eigen, compute_segmentation
 from volseg.segment import coherent_parts, knn_graph, segment_eigenfunctions_many
 
-try:
-    from tests.conftest import shared_path
-except ImportError:  # pragma: no cover - depends on how pytest was started
-    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
-    _mod = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(_mod)
-    shared_path = _mod.shared_path
+from volseg_test_shared_data import shared_path
+
 
 #: A grid a little coarser than the default: the tests stay fast, the balls stay resolved.
 GRID = GridParams(spacing_factor=1.1)

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import io
 import logging
 import time
 import tracemalloc
-from pathlib import Path
 
 import numpy as np
 import plyfile
@@ -20,13 +18,8 @@ from volseg.errors import DegenerateInput, InputError, LimitExceeded, ParseError
 from volseg.io import PointCloud, cloud_id, read_cloud
 from volseg.validate import distinct_points, validate_points
 
-try:
-    from tests.conftest import shared_path
-except ImportError:  # pragma: no cover - depends on how pytest was started
-    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
-    _conftest = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(_conftest)
-    shared_path = _conftest.shared_path
+from volseg_test_shared_data import shared_path
+
 
 RNG = np.random.default_rng(20190601)
 

@@ -9,12 +9,10 @@ and requires agreement to 1e-4 absolute on every metric.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import itertools
 import re
 from collections import defaultdict
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,13 +38,8 @@ from volseg.metrics import (
     rand_index_error,
 )
 
-try:
-    from tests.conftest import SHARED_DATA, shared_path
-except ImportError:  # pragma: no cover - depends on how pytest was started
-    _spec = importlib.util.spec_from_file_location("_volseg_conftest", Path(__file__).parents[1] / "conftest.py")
-    _mod = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(_mod)
-    SHARED_DATA, shared_path = _mod.SHARED_DATA, _mod.shared_path
+from volseg_test_shared_data import SHARED_DATA, shared_path
+
 
 PAIRS_CSV = ("psb", "reference_metrics", "pairs_segEval.csv")
 TOL = 1e-4
