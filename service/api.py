@@ -912,6 +912,8 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
     stats = meta["stats"]
     return {
         "regions": [{k: r[k] for k in ("label", "points", "nodes", "parts")} for r in meta["regions"]],
+        "regions_requested": stats.get("regions_requested"),
+        "regions_short": stats.get("regions_short"),
         "modes": meta["modes"],
         "algorithm": stats["algorithm"],
         "iterations": meta["iterations"],

@@ -179,8 +179,20 @@ class Region(BaseModel):
     parts: int = Field(ge=0, description="Connected pieces of the label on the points' k-nearest-neighbour graph.")
 
 
+class RegionsShort(BaseModel):
+    requested: int = Field(ge=2, description="The K asked for (spec.segmentation.regions).")
+    found: int = Field(ge=1, description="The regions there are.")
+    reason: str = Field(description="Why fewer: Algorithm 1 or 2 left phases empty, the clean-up took "
+                        "regions, or no region could be split further (docs/method.md §6).")
+
+
 class Segmentation(BaseModel):
     regions: list[Region]
+    regions_requested: int | Literal["auto"] | None = Field(
+        None, description="spec.segmentation.regions: K, or 'auto'; null for results stored by an older version.")
+    regions_short: RegionsShort | None = Field(
+        None, description="Set when a given K came out with fewer regions than asked for (the worker logs a "
+        "warning too); null when it did not, for 'auto', and for results stored by an older version.")
     modes: list[int] = Field(description="Eigenfunctions used (1-based over the non-constant ones).")
     algorithm: str = Field(description="'paper' (Algorithm 1 or 2) or 'recursive' (recursive splits).")
     iterations: int = Field(ge=0)

@@ -454,6 +454,9 @@ def cmd_segment(a) -> int:
     if fk.get("final_splits"):
         n_f = fk["final_splits"]
         coherent += f"; {n_f} region{'' if n_f == 1 else 's'} split back to reach K"
+    short = seg.stats.get("regions_short")
+    if short:
+        coherent += f"; {short['found']} of the {short['requested']} regions asked for: {short['reason']}"
     op = seg.stats.get("omega_pieces") or {}
     if op.get("pieces_as_regions", 1) > 1:
         coherent += f"; Ω in {op['pieces_as_regions']} separate pieces (gaps in the sampling?)"

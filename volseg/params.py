@@ -558,7 +558,11 @@ def stage_key(*parts: str) -> str:
 #: adds (volseg.segment.add_regions_to_k).
 #: segmentation 8: open_shell 'auto' (the new default) takes a shell that encloses nothing as filled
 #: when the points scatter off their surface (volseg.radii.surface_scatter).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "10"}
+#: segmentation 9: regions of fewer than min_region_points points merged (volseg.segment.merge_small_regions).
+#: segmentation 10: every given K of recursive splits reached (volseg.segment.split_regions_to_k).
+#: segmentation 11: stats.regions_short (why a given K came out with fewer regions), so that a stored
+#: result that fell short says so rather than reading as one that did not.
+STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "11"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

@@ -2270,6 +2270,26 @@ def _revise(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray, d
     return sorted_labels, refine, part_merge, sub_parts, small
 
 
+def _regions_short(params: SegmentationParams, n_regions: int, phases: int | None) -> dict | None:
+    """Why a given K came out with fewer regions (``stats.regions_short``); None when it did not.
+
+    ``phases`` is the number of phases Algorithm 1 or 2 left non-empty (None for recursive
+    splits, which split back to K where the clean-up took regions, see :func:`split_regions_to_k`).
+    """
+    if params.regions == "auto" or n_regions >= int(params.regions):
+        return None
+    k = int(params.regions)
+    if phases is not None and phases < k:
+        reason = (f"Algorithm {1 if k == 2 else 2} left {k - phases} of its {k} phases empty "
+                  "(the paper's algorithms are not split back to K; algorithm 'recursive' is)")
+    elif phases is not None:
+        reason = "the clean-up and the merge of small regions took what Algorithms 1/2 made"
+    else:
+        reason = (f"no region could be split further into parts of at least {params.min_region_points} points "
+                  f"and {params.min_region_fraction:g} of Ω")
+    return {"requested": k, "found": int(n_regions), "reason": reason}
+
+
 def _finish(
     ctx: _StageContext,
     params: SegmentationParams,
@@ -2289,6 +2309,8 @@ def _finish(
     from .pipeline import SegmentationResult
 
     t0 = time.perf_counter()
+    # Algorithms 1/2 may leave a phase empty; counted before the renumbering drops it
+    phases = int(np.unique(codes).size) if solve["algorithm"] == "paper" else None
     if revised is None:
         revised = _revise(ctx, params, codes)
     sorted_labels, refine, part_merge, sub_parts, small_before = revised
@@ -2339,10 +2361,14 @@ def _finish(
                 "mean_F": [float(v) for v in feats[sel].mean(axis=0)],
             }
         )
+    short = _regions_short(params, n_regions, phases)
+    if short is not None:
+        log.warning("segmentation: %d of the %d regions asked for: %s", n_regions, params.regions, short["reason"])
     stats = {
         "nodes": int(ctx.omega_index.size),
         "regions_requested": params.regions,
         "regions_found": n_regions,
+        "regions_short": short,
         "regions_with_points": int(np.count_nonzero(point_counts)),
         "parts": int(n_pieces),
         "small_regions": small_regions,

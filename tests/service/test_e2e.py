@@ -95,6 +95,7 @@ def test_segmentation_summary_matches_the_labels(client, dumbbell, first_job):
     # the dumbbell is one object, sampled without gaps: Ω is one piece
     assert seg["omega_pieces"] == {"pieces": 1, "pieces_as_regions": 1, "largest_fraction": 1.0}
     assert seg["fixed_k"] is None  # Algorithm 1: no recursive splits to reach K by
+    assert seg["regions_requested"] == 2 and seg["regions_short"] is None  # and both regions are there
     # two balls of some 1500 points each: no region below the size that is merged away
     assert seg["small_regions"] == {"min_points": 8, "merged": 0, "merged_points": 0, "merged_nodes": 0}
 
@@ -123,6 +124,15 @@ def test_a_given_k_is_the_automatic_partition_merged_or_as_it_is(client, dumbbel
     assert all(np.unique(fewer[auto == r]).size == 1 for r in range(k))  # every automatic region kept whole
     _, old_seg = run({"regions": k, "algorithm": "recursive", "fixed_k": "hierarchy"})
     assert old_seg["fixed_k"] == {"mode": "hierarchy", "final_splits": 0}
+    assert auto_seg["regions_requested"] == "auto" and same_seg["regions_requested"] == k
+    assert auto_seg["regions_short"] is None and same_seg["regions_short"] is None
+    # a K the cloud cannot hold with regions of at least 200 points: as many as it can, and the job says why
+    many, many_seg = run({"regions": 64, "algorithm": "recursive", "min_region_points": 200})
+    found = np.unique(many).size
+    assert many_seg["regions_requested"] == 64 and found == len(many_seg["regions"]) < 64
+    assert many_seg["regions_short"]["requested"] == 64 and many_seg["regions_short"]["found"] == found
+    assert many_seg["regions_short"]["reason"].startswith("no region could be split further into parts of at least 200")
+    assert np.bincount(many).min() >= 200
 
 
 def test_second_job_reuses_density_and_eigensolve(client, dumbbell_cloud, first_job):

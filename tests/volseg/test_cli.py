@@ -54,6 +54,16 @@ def test_eigen_then_segment_reusing_it(tmp_path):
     assert rows[0] == "index,label" and len(rows) == n + 1
     assert [int(x.split(",")[1]) for x in rows[1:]] == list(v["label"])
 
+    # a K the sample cannot hold with regions of at least 300 points: the summary says how many and why
+    many = tmp_path / "many.ply"
+    r = _volseg("segment", str(SAMPLE), "-o", str(many), "--eigen-dir", str(out), "--regions", "40",
+                "--min-region-points", "300")
+    assert r.returncode == 0, r.stderr
+    found = np.unique(plyfile.PlyData.read(str(many))["vertex"].data["label"])
+    assert 2 <= found.size < 40 and f"{found.size} regions" in r.stdout, r.stdout
+    assert (f"{found.size} of the 40 regions asked for: no region could be split further into parts of at "
+            "least 300 points") in r.stdout, r.stdout
+
 
 def test_bad_input_exits_2_with_a_message(tmp_path):
     bad = tmp_path / "bad.xyz"

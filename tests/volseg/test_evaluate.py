@@ -948,3 +948,29 @@ def test_every_k_of_the_human_segmentations_of_ant_83_is_reached_with_regions_of
     splits = {k: res.stats["fixed_k"]["final_splits"] for k, res in zip(wanted, results)}
     merged = {k: res.stats["small_regions"]["merged"] for k, res in zip(wanted, results)}
     assert splits == merged and splits[11] == 1 and splits[48] > 1, (splits, merged)
+
+
+@pytest.mark.shared_data
+def test_a_k_the_paper_algorithm_falls_short_of_says_so_and_why(tmp_path, caplog):
+    """Bearing 353's Ω is 14 pieces of rings; Algorithm 2 (K = 4, the paper's) leaves one of its four
+    phases empty there.  The result says so — ``stats.regions_short`` with the count and the reason,
+    and a warning in the log — instead of quietly listing three regions; the same K by recursive
+    splits reaches 4, and K's that are reached say nothing."""
+    from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, _stages, load_models
+
+    model = load_models(shared_path("psb"), ["353"])[0]
+    dens, eig, _ = _stages(model.mesh.vertices, BenchmarkConfig(), StageCache(tmp_path / "cache"))
+    paper = BENCHMARK_SEGMENTATION.model_copy(update={"algorithm": "paper"})
+    with caplog.at_level("WARNING", logger="volseg.segment"):
+        two, four = segment_eigenfunctions_many(dens, eig, paper, [2, 4])
+    assert two.stats["algorithm"] == four.stats["algorithm"] == "paper"
+    assert two.stats["regions_found"] == 2 and two.stats["regions_short"] is None
+    assert np.unique(four.labels).size == four.stats["regions_found"] == 3
+    short = four.stats["regions_short"]
+    assert short["requested"] == 4 and short["found"] == 3
+    assert short["reason"].startswith("Algorithm 2 left 1 of its 4 phases empty")
+    assert four.stats["small_regions"]["merged"] == 0  # the solve emptied it, not the clean-up
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any("3 of the 4 regions asked for: Algorithm 2 left 1" in w for w in warnings), warnings
+    (recursive,) = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, [4])
+    assert recursive.stats["regions_found"] == 4 and recursive.stats["regions_short"] is None
