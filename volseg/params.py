@@ -561,7 +561,8 @@ def stage_key(*parts: str) -> str:
 #: segmentation 9: regions of fewer than min_region_points points merged (volseg.segment.merge_small_regions).
 #: segmentation 10: every given K of recursive splits reached (volseg.segment.split_regions_to_k).
 #: segmentation 11: stats.regions_short (why a given K came out with fewer regions), so that a stored
-#: result that fell short says so rather than reading as one that did not.
+#: result that fell short says so rather than reading as one that did not; and the split back to K
+#: tries the median cut where no region has a two-means cut (volseg.segment.split_regions_to_k).
 STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "11"}
 
 

@@ -886,12 +886,13 @@ def _two_means_threshold(values: np.ndarray) -> float:
     return 0.5 * float(s[j] + s[j + 1])
 
 
-def _principal_split(feats: np.ndarray) -> np.ndarray:
+def _principal_split(feats: np.ndarray, at: str = "two-means") -> np.ndarray:
     """Initial two-region partition of a region: best two-means cut of F along its principal axis.
 
     Returns codes 0 (the side with the larger projection) and 1.  The sign of the
     principal axis is fixed by its largest component, so the codes do not depend on
-    the node order.
+    the node order.  ``at='median'`` cuts at the median projection instead (two halves of
+    the nodes, where the two-means cut would take a few outlying nodes off).
     """
     centred = feats - feats.mean(axis=0)
     cov = centred.T @ centred
@@ -899,7 +900,8 @@ def _principal_split(feats: np.ndarray) -> np.ndarray:
     axis = v[:, -1]
     axis = axis * np.sign(axis[np.argmax(np.abs(axis))])
     proj = centred @ axis
-    return (proj < _two_means_threshold(proj)).astype(np.int64)
+    threshold = float(np.median(proj)) if at == "median" else _two_means_threshold(proj)
+    return (proj < threshold).astype(np.int64)
 
 
 def _sse(feats: np.ndarray) -> float:
@@ -1442,7 +1444,11 @@ def split_regions_to_k(
     and the largest connected piece of one side (on Ω's grid graph; the side of the larger
     projection is tried first) becomes a new region — if it and the rest of the region
     both keep at least ``min_points`` points.  A region that cannot be cut so is passed
-    over for the next one; when none can, fewer than ``k`` regions are returned.  The
+    over for the next one; where none can, the same is tried with the cut at the median
+    projection (two halves of the region's nodes: a region merged from small ones can hold
+    a few outlying nodes that the two-means cut takes off alone), taken only where the rest
+    of the region stays one connected piece; when that fails too, fewer than ``k`` regions
+    are returned.  The
     points of the region go with their nearest node; points the clean-up gave to the
     region from elsewhere stay in it.
 
@@ -1477,25 +1483,37 @@ def split_regions_to_k(
     least = max(int(min_points), 1)
     regions = int(max(nodes.max(initial=-1), points.max(initial=-1))) + 1
     added = 0
-    while regions < k:
-        point_counts = np.bincount(points, minlength=regions)
-        data = [_sse(feats[nodes == r]) for r in range(regions)]
-        new = None
-        for r in sorted(range(regions), key=lambda r: (-data[r], r)):
+
+    def first_cut(at: str, order: list[int], point_counts: np.ndarray):
+        """(nodes, points) of the first region in ``order`` that a cut ``at`` takes a piece from, or None."""
+        for r in order:
             if point_counts[r] < 2 * least:
                 continue
             members = np.flatnonzero(nodes == r)
-            side = _principal_split(feats[members])
+            side = _principal_split(feats[members], at)
             for s in (0, 1):
                 if not np.any(side == s) or np.all(side == s):
                     continue
                 piece = _largest_piece(members[side == s], node_graph, n)
                 moved = (points == r) & np.isin(point_nodes, piece)
-                if least <= np.count_nonzero(moved) <= point_counts[r] - least:
-                    new = (piece, moved)
-                    break
-            if new is not None:
-                break
+                if not least <= np.count_nonzero(moved) <= point_counts[r] - least:
+                    continue
+                if at == "two-means":
+                    return piece, moved
+                # the median cut is blunt: it may cut a region across a thin part and leave a piece of
+                # the rest cut off, so it is taken only where the rest stays one piece
+                rest = np.setdiff1d(members, piece, assume_unique=True)
+                if _largest_piece(rest, node_graph, n).size == rest.size:
+                    return piece, moved
+        return None
+
+    while regions < k:
+        point_counts = np.bincount(points, minlength=regions)
+        data = [_sse(feats[nodes == r]) for r in range(regions)]
+        order = sorted(range(regions), key=lambda r: (-data[r], r))
+        # the two-means cut first, on every region; the median cut only where none has one: a region
+        # merged from small ones can hold a few outlying nodes that the two-means cut takes alone
+        new = first_cut("two-means", order, point_counts) or first_cut("median", order, point_counts)
         if new is None:
             break
         nodes[new[0]] = regions

@@ -427,6 +427,25 @@ def test_regions_are_split_back_to_a_given_k_by_their_features_one_connected_pie
     assert added == 0 and np.array_equal(same, nodes) and np.array_equal(same_points, points)
 
 
+def test_a_region_whose_two_means_cut_takes_one_outlying_node_is_split_back_at_the_median():
+    """A chain of 20 nodes, one point on each, one region: the feature rises evenly from 0 to 1 on
+    nodes 1–19 and is 10 on node 0 (a small region merged in, say).  The two-means cut takes node 0
+    alone — one point, fewer than the 5 a region keeps — so the cut at the median projection is
+    tried: its side of the larger projection is nodes 11–19 and node 0, and the larger connected
+    piece, nodes 11–19, becomes the second region."""
+    feats = np.concatenate([[10.0], np.linspace(0.0, 1.0, 19)])[:, None]
+    assert S._principal_split(feats).tolist() == [0] + [1] * 19  # the two-means cut: node 0 alone
+    nodes = np.zeros(20, dtype=np.int64)
+    graph = _chain_graph(20)
+    two_nodes, two_points, added = S.split_regions_to_k(nodes, nodes, np.arange(20), feats, graph, 2, 5)
+    expected = [0] * 11 + [1] * 9
+    assert added == 1 and two_nodes.tolist() == expected and two_points.tolist() == expected
+    # with 10 points at least, nodes 11–19 are too few, and nodes 1–10 would leave node 0 cut off
+    # from the rest of its region: one region, short
+    _, _, added = S.split_regions_to_k(nodes, nodes, np.arange(20), feats, graph, 2, 10)
+    assert added == 0
+
+
 # --------------------------------------------------------------------------- the pipeline stage
 
 
