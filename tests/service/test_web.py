@@ -321,6 +321,31 @@ def test_canvas_shows_at_least_two_label_colours(session, client, shots):
     assert rows.count() == len(np.unique(labels))
     sizes = [int(rows.nth(i).locator("td").first.inner_text().replace(",", "")) for i in range(rows.count())]
     assert sizes == np.bincount(labels).tolist()
+    # every region asked for is there: no note under the legend
+    assert session.page.is_hidden("#regions-note")
+
+
+def test_fewer_regions_than_asked_for_are_explained_under_the_legend(browser, service, client, tmp_path):
+    """64 regions asked of a cloud of 300 points, where no region may keep fewer than 8: the page
+    shows as many as there are and says, under the legend, how many of the 64 and why — the API's
+    regions_short."""
+    data, _ = live.dumbbell_ply(300, seed=9)
+    path = tmp_path / "small-dumbbell.ply"
+    path.write_bytes(data)
+    p = Page(browser, service).open()
+    try:
+        job_id = p.run_job(path, **{"#regions": "64"})
+        short = client.get(f"/v1/jobs/{job_id}/segmentation").json()["regions_short"]
+        assert short is not None and short["requested"] == 64 and 2 <= short["found"] < 64
+        labels = np.array(client.get(f"/v1/jobs/{job_id}/labels").json()["labels"])
+        assert np.unique(labels).size == short["found"] == p.page.locator("#legend tbody tr").count()
+        assert p.page.is_visible("#regions-note")
+        note = p.page.inner_text("#regions-note")
+        assert note == f"{short['found']} of the 64 regions asked for: {short['reason']}.", note
+        assert "no region could be split further into parts of at least 8 points" in note
+        assert p.errors == [] and p.foreign() == []
+    finally:
+        p.close()
 
 
 def test_download_button_yields_the_labelled_ply_of_the_api(session, client, tmp_path):

@@ -517,6 +517,11 @@
         state.positionsFor = job.cloud_id;
       }
       const ev = await getJSON(`${base}/eigenvalues`);
+      // a given K that came out with fewer regions says so, and why (GET …/segmentation's regions_short)
+      const short = (await getJSON(`${base}/segmentation`)).regions_short;
+      $("regions-note").textContent = short
+        ? `${short.found} of the ${short.requested} regions asked for: ${short.reason}.` : "";
+      show($("regions-note"), Boolean(short));
       const select = $("colour-by");
       const found = pts.count;
       select.replaceChildren(el("option", { value: "labels", textContent: `Labels (${found} region${found === 1 ? "" : "s"})` }));
