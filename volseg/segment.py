@@ -2303,8 +2303,9 @@ def _regions_short(params: SegmentationParams, n_regions: int, phases: int | Non
     elif phases is not None:
         reason = "the clean-up and the merge of small regions took what Algorithms 1/2 made"
     else:
+        # the split back to K (split_regions_to_k) decides last, and it is bound by min_region_points only
         reason = (f"no region could be split further into parts of at least {params.min_region_points} points "
-                  f"and {params.min_region_fraction:g} of Ω")
+                  "(min_region_points)")
     return {"requested": k, "found": int(n_regions), "reason": reason}
 
 
