@@ -1448,9 +1448,8 @@ def split_regions_to_k(
     projection (two halves of the region's nodes: a region merged from small ones can hold
     a few outlying nodes that the two-means cut takes off alone), taken only where the rest
     of the region stays one connected piece; when that fails too, fewer than ``k`` regions
-    are returned.  The
-    points of the region go with their nearest node; points the clean-up gave to the
-    region from elsewhere stay in it.
+    are returned.  The points of the region go with their nearest node; points the clean-up
+    gave to the region from elsewhere stay in it.
 
     Parameters
     ----------
@@ -2004,9 +2003,8 @@ class _StageContext:
     @cached_property
     def point_nodes(self) -> np.ndarray:
         """The nearest node of Ω of every (distinct) point, as a position in C order."""
-        position = np.empty_like(self.order)
-        position[self.order] = np.arange(self.order.size)
-        return position[self.nearest]
+        # the label a point takes from the C-order labelling that numbers every node by its position
+        return _point_labels(self, np.arange(self.order.size))
 
     @cached_property
     def node_graph(self) -> tuple[np.ndarray, np.ndarray]:
