@@ -938,12 +938,21 @@ def test_every_k_of_the_human_segmentations_of_ant_83_is_reached_with_regions_of
     dens, eig, _ = _stages(model.mesh.vertices, BenchmarkConfig(), StageCache(tmp_path / "cache"))
     wanted = [11, 17, 25, 48]
     results = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, wanted)
+    # every distinct point's nearest node of Ω (the map from nodes to points), independently of the pipeline
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(eig.grid.node_coordinates(eig.omega_index)).query(dens.points)[1]
     for k, res in zip(wanted, results):
         counts = np.bincount(res.labels, minlength=k)
         assert res.stats["regions_found"] == k == counts.size, (k, counts.size)
         assert counts.min() >= 8 and [r["points"] for r in res.regions] == counts.tolist()
         assert set(np.unique(res.node_labels)) == set(range(k))
         assert [r["nodes"] for r in res.regions] == np.bincount(res.node_labels, minlength=k).tolist()
+        # the points split back went with their nodes: only the points the clean-up moved differ from theirs
+        point_labels = np.empty(len(dens.points), dtype=np.int64)
+        point_labels[dens.inverse] = res.labels
+        off = np.count_nonzero(point_labels != res.node_labels[nearest])
+        assert off <= res.stats["cleanup"]["merged_points"], (k, off, res.stats["cleanup"])
     # the splits reached K (at 48 too), so what is split back is what the merge of small regions took
     splits = {k: res.stats["fixed_k"]["final_splits"] for k, res in zip(wanted, results)}
     merged = {k: res.stats["small_regions"]["merged"] for k, res in zip(wanted, results)}
