@@ -23,7 +23,7 @@ stay as they are).
   to the points.
 
 Prints the 38-model averages of the five PSB metrics per variant (lower is better) and the
-mean K.  The figures are in docs/method.md §7 and docs/evaluation.md.
+mean K.  The figures are in docs/method.md §7 and docs/evaluation-experiments.md.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@
 For each K (and ``auto``) one segmentation per model by recursive splits (``algorithm='recursive'``,
 all from one hierarchy), scored against every human segmentation as the ``auto`` protocol of
 ``volseg evaluate`` does.  The last row picks, per model and per metric, the K that scores best
-— an oracle no rule for K can beat with these hierarchies.  The figures are in docs/evaluation.md.
+— an oracle no rule for K can beat with these hierarchies.  The figures are in
+docs/evaluation-experiments.md.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ surface baseline, then prints
   models of ``--exclude`` left out in a second row when given.
 
 With ``-o DIR`` every run's JSON (as ``volseg evaluate -o`` writes it) is kept there as
-``{method}_sf{factor}.json``.  The figures are in docs/evaluation.md ("How much the grid
+``{method}_sf{factor}.json``.  The figures are in docs/evaluation-experiments.md ("How much the grid
 alone moves the averages").  From a warm stage cache the six runs take about 6 minutes on
 2 cores; from an empty one about 13.
 """

@@ -25,7 +25,7 @@ The rows are scored like ``volseg evaluate`` scores its labels.  Each member is 
 harness's cache: the runs ``volseg evaluate [--noise P] --rotate S`` and ``--spacing-factor F``
 (``--protocol auto`` is enough) with the same ``--cache-dir`` fill it, otherwise this script
 computes the stages itself (about 100 s per member for the 38 models on two cores).  The figures
-are in docs/evaluation.md ("A consensus of several lattices").
+are in docs/evaluation-experiments.md ("A consensus of several lattices").
 """
 
 from __future__ import annotations

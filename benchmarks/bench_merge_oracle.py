@@ -14,7 +14,7 @@ this oracle with these regions, so its row bounds what any rule for merging (or 
 rule for merging the hierarchy) can reach from them.  From a deep enough over-split
 (``--over-threshold 0.002 --over-max-regions 40``) it reaches 1−RI 0.124 and HD 0.128 on the 38
 models: the boundaries people draw are among the hierarchy's, the rule to pick them is what is
-missing.  The figures are in docs/evaluation.md.
+missing.  The figures are in docs/evaluation-experiments.md.
 """
 
 from __future__ import annotations

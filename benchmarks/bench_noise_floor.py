@@ -12,8 +12,8 @@ This script measures what that band costs on its own: for each model it segments
 nearest to it (the clean run's partition of space, read at the noisy positions, as a method whose
 decisions the noise did not move would label them), and scores those labels like ``volseg
 evaluate`` does.  The change of this row from the clean one is the part of the noisy run's change
-that no method could avoid; the rest is decisions the noise moved (docs/evaluation.md, "Which
-stage the noise reaches").  The noisy cloud is ``volseg evaluate``'s own (:func:`volseg.evaluate.benchmark_points`,
+that no method could avoid; the rest is decisions the noise moved
+(docs/evaluation-experiments.md, "Which stage the noise reaches").  The noisy cloud is ``volseg evaluate``'s own (:func:`volseg.evaluate.benchmark_points`,
 seed ``--seed`` + model id), so the rows compare with its ``--noise P --seed S`` runs.
 """
 

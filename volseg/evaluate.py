@@ -187,7 +187,7 @@ def rotated_points(points: np.ndarray, seed: int | None) -> np.ndarray:
     The rotation is :meth:`scipy.spatial.transform.Rotation.random` for ``seed``, so a seed always
     gives the same rotation.  The benchmark's meshes come in their canonical, mostly upright poses,
     axis-parallel to the grid; turning them measures how much a result owes to that pose
-    (docs/evaluation.md, "How much the averages owe to the models' pose").
+    (docs/evaluation-experiments.md, "How much the averages owe to the models' pose").
     """
     pts = np.asarray(points, dtype=np.float64)
     if seed is None:
