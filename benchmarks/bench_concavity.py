@@ -47,7 +47,8 @@ from volseg.evaluate import (
 )
 from volseg.creases import crease_capacities, outward_normals, solid_of_shell
 from volseg.metrics import MeshMetricsContext
-from volseg.segment import _StageContext, coherent_parts, knn_graph, refine_boundaries, segment_eigenfunctions_many
+from volseg.segment import coherent_parts, knn_graph, refine_boundaries, segment_eigenfunctions_many
+from volseg.segment.stage import _StageContext
 
 log = logging.getLogger("bench_concavity")
 METRICS = ("CD", "HD", "RI_error", "GCE_facecount", "LCE_facecount")
@@ -131,7 +132,7 @@ def _one(task) -> dict:
                                                                 graph, a.eta)
         for h in a.hops:
             labels = base
-            if capacity is not None:  # as volseg.segment._refine: the cut, then the clean-up again
+            if capacity is not None:  # as volseg.segment.stage._refine: the cut, then the clean-up again
                 labels, _ = coherent_parts(refine_boundaries(base, graph, capacity, h)[0], graph, min_points)
             out[f"min-cut h={h}, normals {kind}"] = score(labels)
     for h in a.node_hops:  # the library's own refinement (refine=True) with band h

@@ -25,7 +25,8 @@ import numpy as np
 from bench_fixed_k import METRICS, _mean, map_models, model_stages, psb_parser  # this script's folder is on sys.path
 
 from volseg.evaluate import score_point_labels
-from volseg.segment import _StageContext, segment_eigenfunctions_many
+from volseg.segment import segment_eigenfunctions_many
+from volseg.segment.stage import _StageContext
 
 OBJECTIVE = ("RI_error", "HD")
 

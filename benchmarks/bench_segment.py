@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from volseg import segment as S  # noqa: E402
+from volseg.segment.split_bregman import _build_operator  # noqa: E402
 from volseg.params import SegmentationParams  # noqa: E402
 
 
@@ -55,7 +56,7 @@ def time_solver(features, mask, phi, regions, repeat, **kw):
     best = None
     for _ in range(repeat):
         t0 = time.perf_counter()
-        S._build_operator(mask, phi, kw.get("boundary", "neumann"))
+        _build_operator(mask, phi, kw.get("boundary", "neumann"))
         t1 = time.perf_counter()
         _, _, hist = fn(features, mask, phi, return_history=True, **kw)
         t2 = time.perf_counter()
@@ -128,7 +129,7 @@ def main(argv=None):
             best = None
             for _ in range(args.repeat):
                 tb = time.perf_counter()
-                S._build_operator(mask, dens.phi, "neumann")
+                _build_operator(mask, dens.phi, "neumann")
                 build = time.perf_counter() - tb
                 t1 = time.perf_counter()
                 res = compute_segmentation(dens, eig, SegmentationParams(regions=regions, modes=modes))

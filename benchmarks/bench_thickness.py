@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from volseg.io import read_cloud  # noqa: E402
 from volseg.params import EigenParams, SegmentationParams  # noqa: E402
 from volseg.pipeline import compute_density, compute_eigen, compute_segmentation  # noqa: E402
-from volseg.segment import _StageContext  # noqa: E402
+from volseg.segment.stage import _StageContext  # noqa: E402
 from volseg.thickness import filled_shape, local_thickness, shape_diameter  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -149,7 +149,7 @@ def test_the_pruned_search_for_the_best_split_is_the_exhaustive_one_with_fewer_s
     # a split never gains more than its region's data term, so regions whose term is below the best
     # gain found need no solve; the hierarchy, the automatic K and the deep partition of the
     # sub-parts (here at most 24 regions) must be exactly those of the exhaustive search
-    from volseg.segment import _RecursiveSplitter
+    from volseg.segment.hierarchy import _RecursiveSplitter
 
     _, dens, eig = chains[5]
     params = SegmentationParams(algorithm="recursive", sub_part_max_regions=24)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from volseg import segment as S
+from volseg.segment import graphs, hierarchy, split_bregman, stage
 from volseg.errors import InputError
 from volseg.grid import Grid
 from volseg.params import SegmentationParams
@@ -143,7 +144,7 @@ def test_energy_matches_its_definition(dumbbell_shell):
     labels, psi, hist = S.split_bregman_two_phase(f, mask, phi, weights=w, max_iter=7, return_history=True)
     c = hist["means"][:, 0]
     assert c[0] == pytest.approx(f[labels == 0].mean()) and c[1] == pytest.approx(f[labels == 1].mean())
-    op = S._build_operator(mask, phi, "neumann")
+    op = split_bregman._build_operator(mask, phi, "neumann")
     grad = (op.grad @ psi[op.perm]).reshape(3, -1)
     tv = np.sqrt((grad**2).sum(axis=0)).sum()
     data = np.sum(w[0] * (f - c[0]) ** 2 * psi + w[1] * (f - c[1]) ** 2 * (1 - psi))
@@ -259,7 +260,7 @@ def test_empty_region_stays_empty(dumbbell_shell):
 def _extension_errors(h):
     """Max and RMS error on the ring of E ψ and of the neighbour mean p⁽⁰⁾, ψ = f(direction)."""
     x, phi, mask, grid = sphere_shell(h=h)
-    op = S._build_operator(mask, phi, "neumann")
+    op = split_bregman._build_operator(mask, phi, "neumann")
 
     def f(q):
         r = np.linalg.norm(q, axis=1)
@@ -356,7 +357,7 @@ def test_input_validation(dumbbell_shell):
 
 
 def test_renumber_largest_first_and_drops_empty():
-    labels, order = S._renumber(np.array([3, 3, 0, 3, 0, 1]))
+    labels, order = graphs._renumber(np.array([3, 3, 0, 3, 0, 1]))
     assert labels.tolist() == [0, 0, 1, 0, 1, 2]
     assert order.tolist() == [3, 0, 1]
 
@@ -434,7 +435,7 @@ def test_a_region_whose_two_means_cut_takes_one_outlying_node_is_split_back_at_t
     tried: its side of the larger projection is nodes 11–19 and node 0, and the larger connected
     piece, nodes 11–19, becomes the second region."""
     feats = np.concatenate([[10.0], np.linspace(0.0, 1.0, 19)])[:, None]
-    assert S._principal_split(feats).tolist() == [0] + [1] * 19  # the two-means cut: node 0 alone
+    assert hierarchy._principal_split(feats).tolist() == [0] + [1] * 19  # the two-means cut: node 0 alone
     nodes = np.zeros(20, dtype=np.int64)
     graph = _chain_graph(20)
     two_nodes, two_points, added = S.split_regions_to_k(nodes, nodes, np.arange(20), feats, graph, 2, 5)
@@ -704,7 +705,7 @@ def test_refine_finds_the_crease_of_a_thin_part_with_the_filled_shapes_normals(d
     from volseg import creases as C
 
     pts, dens, eig = dumbbell_pipeline
-    ctx = S._StageContext(dens, eig)
+    ctx = stage._StageContext(dens, eig)
     xyz = eig.grid.node_coordinates(np.flatnonzero(ctx.mask.ravel()))
     rows, cols = ctx.node_graph
     start = (xyz[:, 0] > start_x).astype(np.int64)  # a cut across the neck, 0.2–0.3 off the left junction
@@ -979,7 +980,7 @@ def test_thickness_of_an_enclosed_shell_is_computed_once_for_both_open_shell_val
     """open_shell only matters where Ω encloses nothing; on the dumbbell's closed shell both values
     give the one channel, computed once."""
     _, dens, eig = dumbbell_pipeline
-    ctx = S._StageContext(dens, eig)
+    ctx = stage._StageContext(dens, eig)
     assert ctx.solid is not None
     skip = ctx.thickness(20, "local", "skip")
     filled = ctx.thickness(20, "local", "as-filled")
@@ -1024,7 +1025,7 @@ def test_the_fidelity_means_and_distances_are_the_regions_own():
     rng = np.random.default_rng(4)
     feats = rng.standard_normal((500, 5))
     weights = np.array([1.0, 2.0, 0.5, 1.5])
-    fid = S._Fidelity(feats, weights)
+    fid = split_bregman._Fidelity(feats, weights)
     labels = rng.integers(0, 3, 500)  # region 3 empty
     e = fid.update(labels)
     for r in range(3):
