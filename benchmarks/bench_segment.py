@@ -102,8 +102,6 @@ def main(argv=None):
     if args.no_real:
         return
     try:
-        import volseg.eigen  # noqa: F401
-        import volseg.fem  # noqa: F401
         from volseg import shapes
         from volseg.params import EigenParams, GridParams
         from volseg.pipeline import compute_density, compute_eigen, compute_segmentation

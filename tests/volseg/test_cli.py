@@ -173,3 +173,39 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     assert "8 regions split back to reach K" in r.stdout, r.stdout
     many = np.bincount(np.asarray(plyfile.PlyData.read(str(most))["vertex"]["label"]))
     assert many.size == 64 and many.min() >= 8
+
+
+def _pieces_per_label(points: np.ndarray, labels: np.ndarray, k: int = 8) -> np.ndarray:
+    """Connected pieces of every label on the points' k-nearest-neighbour graph (scipy, independently
+    of volseg's own graph): edges from each point to its k nearest others, kept where both ends agree."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    _, near = cKDTree(points).query(points, k=k + 1)
+    rows, cols = np.repeat(np.arange(len(points)), k), near[:, 1:].ravel()
+    same = labels[rows] == labels[cols]
+    graph = coo_matrix((np.ones(same.sum()), (rows[same], cols[same])), shape=(len(points),) * 2)
+    _, piece = connected_components(graph, directed=False)
+    first = np.zeros(piece.max() + 1, dtype=np.int64)
+    first[piece] = labels
+    return np.bincount(first, minlength=labels.max() + 1)
+
+
+def test_regions_split_back_to_a_given_k_are_each_one_coherent_part(tmp_path):
+    """The bunny with ``--regions 16 --min-region-points 400``: the merge of the small regions leaves 6,
+    and the regions split back to reach K used to cut a region across its middle and leave the rest of it
+    in pieces on both sides (13 regions in 28 parts, pieces of 1 to 268 grid nodes).  Now what a cut cuts
+    off goes with the new region and the clean-up runs once more after the split back: every label of
+    the PLY is one connected piece of the points' graph and keeps at least 400 points."""
+    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
+    out = tmp_path / "sixteen.ply"
+    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "16", "--min-region-points", "400")
+    assert r.returncode == 0, r.stderr
+    vertex = plyfile.PlyData.read(str(out))["vertex"]
+    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
+    labels = np.asarray(vertex["label"]).astype(np.int64)
+    counts = np.bincount(labels)
+    assert 10 <= counts.size <= 16 and counts.min() >= 400, counts
+    assert _pieces_per_label(points, labels).tolist() == [1] * counts.size
+    assert f"{counts.size} regions (" in r.stdout and f"in {counts.size} coherent parts" in r.stdout, r.stdout

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from volseg import segment as S
-from volseg.segment import graphs, hierarchy, split_bregman, stage
+from volseg.segment import graphs, hierarchy, parts, split_bregman, stage
 from volseg.errors import InputError
 from volseg.grid import Grid
 from volseg.params import SegmentationParams
@@ -426,6 +426,24 @@ def test_regions_are_split_back_to_a_given_k_by_their_features_one_connected_pie
     # K reached already: nothing changes
     same, same_points, added = S.split_regions_to_k(nodes, points, point_nodes, feats, graph, 2, 3)
     assert added == 0 and np.array_equal(same, nodes) and np.array_equal(same_points, points)
+
+
+def test_a_region_cut_across_its_middle_keeps_its_rest_in_one_piece():
+    """A chain of 20 nodes, one point on each, one region whose feature is 1 on nodes 6–9 and 0 on the
+    rest.  The two-means cut puts nodes 6–9 on one side; taking them alone would leave the rest in two
+    pieces, nodes 0–5 and 10–19, so the smaller of those, cut off from the rest by the new region, goes
+    with it: the new region is nodes 0–9, the old one 10–19, both connected.  On a region of two
+    separate parts only the part that the cut is in is touched."""
+    feats = np.array([0.0] * 6 + [1.0] * 4 + [0.0] * 10)[:, None]
+    nodes = np.zeros(20, dtype=np.int64)
+    graph = _chain_graph(20)
+    assert parts._with_cut_off_fragments(np.arange(6, 10), np.arange(20), graph, 20).tolist() == list(range(10))
+    two_nodes, two_points, added = S.split_regions_to_k(nodes, nodes, np.arange(20), feats, graph, 2, 3)
+    assert added == 1 and two_nodes.tolist() == [1] * 10 + [0] * 10 and two_points.tolist() == two_nodes.tolist()
+    # the region in two parts, nodes 0–9 and 12–19 (nodes 10–11 another region): a cut at 3–5 takes 0–2
+    # with it, and nodes 12–19 stay where they were
+    region = np.concatenate([np.arange(10), np.arange(12, 20)])
+    assert parts._with_cut_off_fragments(np.arange(3, 6), region, graph, 20).tolist() == list(range(6))
 
 
 def test_a_region_whose_two_means_cut_takes_one_outlying_node_is_split_back_at_the_median():

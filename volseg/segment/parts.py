@@ -225,6 +225,27 @@ def _largest_piece(nodes: np.ndarray, graph: tuple[np.ndarray, np.ndarray], n: i
     return np.sort(nodes[piece[nodes] == np.argmax(np.bincount(piece[nodes]))])
 
 
+def _with_cut_off_fragments(piece: np.ndarray, members: np.ndarray, graph: tuple[np.ndarray, np.ndarray],
+                            n: int) -> np.ndarray:
+    """``piece`` (connected, part of the region ``members``) with what taking it would cut off.
+
+    Taking ``piece`` out of the connected part of the region that holds it can leave the rest of
+    that part in several fragments (a cut across a thin part, or a side that reaches round).
+    All but the largest would stay behind as fragments of the old region, away from its body,
+    so they go with ``piece``; each touches it (it was joined to the rest through it), so
+    both the new region and what is left of that part of the old one are connected.  Other
+    parts of the region (a region can be, say, two legs) are left alone.  Sorted node numbers.
+    """
+    inside = np.zeros(n, dtype=bool)
+    inside[members] = True
+    _, part = _pieces_of_labels(n, graph[0], graph[1], inside)  # no edge joins the region to the rest
+    home = members[part[members] == part[piece[0]]]
+    rest = np.setdiff1d(home, piece, assume_unique=True)
+    if rest.size == 0:
+        return piece
+    return np.setdiff1d(home, _largest_piece(rest, graph, n), assume_unique=True)
+
+
 def split_regions_to_k(
     node_labels: np.ndarray,
     point_labels: np.ndarray,
@@ -245,13 +266,14 @@ def split_regions_to_k(
     those with at least ``2 × min_points`` points is cut by the best two-means cut along
     the principal axis of its features (:func:`_principal_split`, the splits' own start),
     and the largest connected piece of one side (on Ω's grid graph; the side of the larger
-    projection is tried first) becomes a new region — if it and the rest of the region
-    both keep at least ``min_points`` points.  A region that cannot be cut so is passed
-    over for the next one; where none can, the same is tried with the cut at the median
-    projection (two halves of the region's nodes: a region merged from small ones can hold
-    a few outlying nodes that the two-means cut takes off alone), taken only where the rest
-    of the region stays one connected piece; when that fails too, fewer than ``k`` regions
-    are returned.  The points of the region go with their nearest node; points the clean-up
+    projection is tried first), with whatever taking it cuts off from the rest of its part
+    of the region (:func:`_with_cut_off_fragments`, so that neither side is left in
+    fragments), becomes a new region — if it and the rest of the region both keep at least
+    ``min_points`` points.  A region that cannot be cut so is passed over for the next one;
+    where none can, the same is tried with the cut at the median projection (two halves of
+    the region's nodes: a region merged from small ones can hold a few outlying nodes that
+    the two-means cut takes off alone); when that fails too, fewer than ``k`` regions are
+    returned.  The points of the region go with their nearest node; points the clean-up
     gave to the region from elsewhere stay in it.
 
     Parameters
@@ -296,16 +318,10 @@ def split_regions_to_k(
             for s in (0, 1):
                 if not np.any(side == s) or np.all(side == s):
                     continue
-                piece = _largest_piece(members[side == s], node_graph, n)
+                piece = _with_cut_off_fragments(_largest_piece(members[side == s], node_graph, n), members,
+                                                node_graph, n)
                 moved = (points == r) & np.isin(point_nodes, piece)
-                if not least <= np.count_nonzero(moved) <= point_counts[r] - least:
-                    continue
-                if at == "two-means":
-                    return piece, moved
-                # the median cut is blunt: it may cut a region across a thin part and leave a piece of
-                # the rest cut off, so it is taken only where the rest stays one piece
-                rest = np.setdiff1d(members, piece, assume_unique=True)
-                if _largest_piece(rest, node_graph, n).size == rest.size:
+                if least <= np.count_nonzero(moved) <= point_counts[r] - least:
                     return piece, moved
         return None
 

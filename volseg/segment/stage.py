@@ -473,6 +473,18 @@ def _finish(
             sorted_labels, distinct, final_splits = split_regions_to_k(
                 sorted_labels, distinct, ctx.point_nodes, feats, ctx.node_graph, int(params.regions),
                 params.min_region_points)
+        if final_splits and params.cleanup and min_points > 1:
+            # the points of a region split back go with their nearest nodes, and a few of them can lie
+            # apart from the rest on the points' graph: the clean-up once more, for those
+            distinct, again = coherent_parts(distinct, graph, min_points,
+                                             islands_only=params.cleanup_scope == "islands")
+            for key in ("merged_pieces", "merged_points", "rounds"):
+                cleanup[key] += again[key]
+            cleanup["pieces"] = again["pieces"]
+            # and should that leave a region short of min_region_points, it is merged as before
+            sorted_labels, distinct, small_last = _merge_small(ctx, params, sorted_labels, distinct)
+            small_after = {key: value + small_last[key] if key != "min_points" else value
+                           for key, value in small_after.items()}
         solve = dict(solve, fixed_k=dict(solve.get("fixed_k") or {}, final_splits=final_splits))
     small_regions = {key: value + small_after[key] if key != "min_points" else value
                      for key, value in small_before.items()}
