@@ -3,8 +3,8 @@
 Two kinds of check:
 
 * **The report quotes the committed JSONs.**  Every number of the report's summary tables (at a
-  glance, the main table, volumetric − surface, noise and its change from clean, per category, per
-  model) is read back from the Markdown and compared with the value the committed
+  glance, the main table, volumetric − surface, noise and its change from clean, per category, one
+  setting changed at a time, per model) is read back from the Markdown and compared with the value the committed
   ``docs/evaluation/*.json`` give, at the precision the report prints it (a shown 0.279 must be
   the value rounded to three decimals).  Cheap; needs no shared data.
 * **The committed JSONs are what the code computes.**  The whole 38-model run of ``volseg evaluate``
@@ -161,6 +161,18 @@ def test_the_report_quotes_the_committed_figures():
         _check(f"per model, {m['model_id']}", cells[7:],
                [auto["metrics"]["RI_error"], auto["metrics"]["HD"], by["metrics"]["RI_error"], by["metrics"]["HD"]],
                problems)
+
+    # one setting changed at a time (benchmarks/bench_ablations.py): a row per variant, its label the
+    # variant's name (with a note in brackets for some)
+    ablations = _rows(_section("### Automatic modes and the other choices"))
+    for name, row in _result("ablations")["rows"].items():
+        label = next((lab for lab in ablations if lab == name or lab.startswith(name + " (")), None)
+        if label is None:
+            problems.append(f"ablations: no row for {name!r}")
+            continue
+        a, b = row["auto"], row["by-segmentation"]
+        _check(f"ablations, {name}", ablations[label],
+               [a[m] for m in GLANCE_COLUMNS] + [a["mean_regions"]] + [b[m] for m in GLANCE_COLUMNS], problems)
 
     assert not problems, "docs/evaluation.md and docs/evaluation/*.json disagree:\n" + "\n".join(problems)
 
