@@ -103,7 +103,8 @@ def test_the_report_quotes_the_committed_figures():
            [human[m] for m in GLANCE_COLUMNS], problems)
 
     # the main table and the noise table share their first rows; every row is checked where it appears
-    main = {**_rows(_section("### Noise")), **_rows(_section("## Results (38 models)"))}
+    results, noise = _rows(_section("## Results (38 models)")), _rows(_section("### Noise"))
+    main = {**noise, **results}
     for label, result, protocol in [
         ("volseg volumetric, auto, mean K {k}", volumetric, "auto"),
         ("volseg volumetric, by-segmentation", volumetric, "by-segmentation"),
@@ -125,9 +126,8 @@ def test_the_report_quotes_the_committed_figures():
     from volseg.evaluate import compare_results
 
     comparison = compare_results(volumetric, surface)
-    rows = _rows(_section("## Results (38 models)"))
     for label, protocol in [("auto", "auto"), ("by segmentation", "by-segmentation")]:
-        for cell, metric in zip(rows[label], GLANCE_COLUMNS):
+        for cell, metric in zip(results[label], GLANCE_COLUMNS):
             c = comparison[protocol][metric]
             shown = re.fullmatch(r"(\S+) \[(\S+), (\S+)\]", cell)
             assert shown, f"volumetric − surface, {label}, {metric}: cannot read {cell!r}"
@@ -135,7 +135,6 @@ def test_the_report_quotes_the_committed_figures():
                    [c["difference"], c["low"], c["high"]], problems)
 
     # the change from clean under noise (face-count GCE and LCE)
-    noise = _rows(_section("### Noise"))
     for label, result in [("1 % (seed 0, the committed JSON)", noise1), ("0.5 %", noise05)]:
         for cell, protocol in zip(noise[label], ("auto", "by-segmentation")):
             change = [_summary(result, protocol)[m] - _summary(volumetric, protocol)[m] for m in GLANCE_COLUMNS]
@@ -218,10 +217,10 @@ def fresh_runs(tmp_path_factory):
 
     psb = shared_path("psb")
     cache = tmp_path_factory.mktemp("stages")
-    volumetric = run_benchmark(psb, BenchmarkConfig(), cache_dir=cache, jobs=2)
     config = BenchmarkConfig()
     surface = BenchmarkConfig(eigen=config.eigen.model_copy(update={"method": "surface"}))
-    return {"volumetric": volumetric, "surface": run_benchmark(psb, surface, cache_dir=cache, jobs=2)}
+    return {"volumetric": run_benchmark(psb, config, cache_dir=cache, jobs=2),
+            "surface": run_benchmark(psb, surface, cache_dir=cache, jobs=2)}
 
 
 @pytest.mark.shared_data

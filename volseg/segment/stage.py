@@ -407,6 +407,15 @@ def _revise(ctx: _StageContext, params: SegmentationParams, codes: np.ndarray, d
     return sorted_labels, refine, part_merge, sub_parts, small
 
 
+#: the counts of :func:`merge_small_regions`'s info (``min_points`` is a setting, not a count)
+_SMALL_REGION_COUNTS = ("merged", "merged_points", "merged_nodes")
+
+
+def _summed(first: dict, then: dict, keys: Sequence[str]) -> dict:
+    """``first`` with the counts ``keys`` of a stage run twice added up (``then`` the second run's)."""
+    return {**first, **{key: first[key] + then[key] for key in keys}}
+
+
 def _regions_short(params: SegmentationParams, n_regions: int, phases: int | None) -> dict | None:
     """Why a given K came out with fewer regions (``stats.regions_short``); None when it did not.
 
@@ -455,9 +464,13 @@ def _finish(
     distinct = _point_labels(ctx, sorted_labels)
     graph = ctx.graph(params.cleanup_knn)
     min_points = int(np.ceil(params.cleanup_fraction * distinct.size))
-    if params.cleanup and min_points > 1:
-        distinct, cleanup = coherent_parts(distinct, graph, min_points,
-                                           islands_only=params.cleanup_scope == "islands")
+    cleaning = params.cleanup and min_points > 1
+
+    def clean(labels: np.ndarray):
+        return coherent_parts(labels, graph, min_points, islands_only=params.cleanup_scope == "islands")
+
+    if cleaning:
+        distinct, cleanup = clean(distinct)
     else:
         count, _ = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
         cleanup = {"merged_pieces": 0, "merged_points": 0, "pieces": int(count), "rounds": 0, "min_points": 0}
@@ -473,21 +486,17 @@ def _finish(
             sorted_labels, distinct, final_splits = split_regions_to_k(
                 sorted_labels, distinct, ctx.point_nodes, feats, ctx.node_graph, int(params.regions),
                 params.min_region_points)
-        if final_splits and params.cleanup and min_points > 1:
+        if final_splits and cleaning:
             # the points of a region split back go with their nearest nodes, and a few of them can lie
             # apart from the rest on the points' graph: the clean-up once more, for those
-            distinct, again = coherent_parts(distinct, graph, min_points,
-                                             islands_only=params.cleanup_scope == "islands")
-            for key in ("merged_pieces", "merged_points", "rounds"):
-                cleanup[key] += again[key]
-            cleanup["pieces"] = again["pieces"]
+            distinct, again = clean(distinct)
+            cleanup = dict(_summed(cleanup, again, ("merged_pieces", "merged_points", "rounds")),
+                           pieces=again["pieces"])
             # and should that leave a region short of min_region_points, it is merged as before
             sorted_labels, distinct, small_last = _merge_small(ctx, params, sorted_labels, distinct)
-            small_after = {key: value + small_last[key] if key != "min_points" else value
-                           for key, value in small_after.items()}
+            small_after = _summed(small_after, small_last, _SMALL_REGION_COUNTS)
         solve = dict(solve, fixed_k=dict(solve.get("fixed_k") or {}, final_splits=final_splits))
-    small_regions = {key: value + small_after[key] if key != "min_points" else value
-                     for key, value in small_before.items()}
+    small_regions = _summed(small_before, small_after, _SMALL_REGION_COUNTS)
     node_labels = _in_eigen_order(ctx, sorted_labels)
     n_regions = int(sorted_labels.max()) + 1
     n_pieces, piece = _pieces_of_labels(distinct.size, graph[0], graph[1], distinct)
