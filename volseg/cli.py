@@ -16,6 +16,7 @@ import logging
 import sys
 
 from . import __version__
+from .cli_core import HelpFormatter
 
 _COMMAND_MODULES = ["volseg.cli_core", "service.cli", "volseg.evaluate"]
 
@@ -24,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="volseg",
         description="Segment point clouds with volumetric Laplace-Beltrami eigenfunctions (Li et al., CAGD 2019).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"volseg {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")

@@ -26,6 +26,23 @@ log = logging.getLogger(__name__)
 _STATE = "state"
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that shows an option's default where it tells the reader something.
+
+    argparse's :class:`~argparse.ArgumentDefaultsHelpFormatter` appends "(default: …)" to every
+    option, which prints "(default: None)" for options whose default is worked out at run time
+    (their help says how) and "(default: False)" for every flag.  This one leaves those out, and
+    leaves the help alone where it already gives its default in brackets.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (action.default is None or action.default is argparse.SUPPRESS or action.nargs == 0
+                or "(default" in text):
+            return text
+        return super()._get_help_string(action)
+
+
 # ----------------------------------------------------------------------------- options
 
 
@@ -46,7 +63,7 @@ def _add_density_grid_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--resolution", type=int, default=None,
                    help="cells along the longest side of the padded bounding box (instead of --spacing)")
     g.add_argument("--spacing-factor", type=float, default=gp.spacing_factor,
-                   help="default spacing = this × mean point radius")
+                   help="the spacing when neither --spacing nor --resolution is given = this × mean point radius")
 
 
 def _add_eigen_options(p: argparse.ArgumentParser) -> None:
@@ -480,7 +497,7 @@ def cmd_segment(a) -> int:
 
 
 def register(sub) -> None:
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
     p = sub.add_parser("eigen", help="volumetric Laplace–Beltrami eigenpairs of a point cloud", formatter_class=fmt,
                        description="Compute the k smallest eigenpairs of the level-set Laplace–Beltrami operator "
                                    "on Ω = {φ ≥ 1} and write them to OUTDIR.")

@@ -58,7 +58,7 @@ import numpy as np
 from .errors import NumericalError, VolsegError
 from .mesh import TriMesh, read_off_mesh, read_seg, split_into_connected_parts, vertex_labels_to_faces
 from .metrics import METRIC_NAMES, MeshMetricsContext, evaluate_pair
-from .cli_core import add_conductivity_options, add_segment_options, at_least_one, prepare_outputs, segment_params
+from .cli_core import HelpFormatter, add_conductivity_options, add_segment_options, at_least_one, prepare_outputs, segment_params
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams, eigen_key, grid_key, stage_key
 
 log = logging.getLogger(__name__)
@@ -1110,7 +1110,7 @@ def cmd_evaluate(a) -> int:
 
 def register(sub) -> None:
     """Add ``volseg evaluate`` to the command line."""
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
     p = sub.add_parser(
         "evaluate",
         help="score the segmentation on the Princeton Segmentation Benchmark",

@@ -209,3 +209,28 @@ def test_regions_split_back_to_a_given_k_are_each_one_coherent_part(tmp_path):
     assert 10 <= counts.size <= 16 and counts.min() >= 400, counts
     assert _pieces_per_label(points, labels).tolist() == [1] * counts.size
     assert f"{counts.size} regions (" in r.stdout and f"in {counts.size} coherent parts" in r.stdout, r.stdout
+
+
+def test_help_shows_each_default_once_and_never_none_or_false():
+    """Every command's --help gives an option's default where it has one (the value the
+    parameters' own defaults hold), never "(default: None)" for a default worked out at run time
+    or "(default: False)" for a flag, and never twice for one option."""
+    import re
+
+    from volseg.params import DensityParams, EigenParams, SegmentationParams
+
+    commands = ["eigen", "segment", "evaluate", "serve", "worker", "gc", "apikey"]
+    for command in commands:
+        out = _volseg(command, "--help")
+        assert out.returncode == 0, (command, out.stderr)
+        text = " ".join(out.stdout.split())  # argparse wraps lines; one line, one space
+        assert "(default: None)" not in text and "(default: False)" not in text, command
+        # an option's help runs from its name to the next option's name
+        for chunk in re.split(r" (?=--?[a-z][\w-]* )", text):
+            assert len(re.findall(r"\(default", chunk)) <= 1, (command, chunk)
+    segment = " ".join(_volseg("segment", "--help").stdout.split())
+    assert f"--knn KNN k of the knn radius estimate (default: {DensityParams().knn})" in segment
+    assert f"(default: {EigenParams().tol:g})" in segment
+    assert re.search(rf"--min-region-points MIN_REGION_POINTS .*?\(default: {SegmentationParams().min_region_points}\)",
+                     segment)
+    assert "--ascii ASCII PLY instead of binary little-endian --progress" in segment  # a flag: no default shown
