@@ -183,7 +183,8 @@ class RegionsShort(BaseModel):
     requested: int = Field(ge=2, description="The K asked for (spec.segmentation.regions).")
     found: int = Field(ge=1, description="The regions there are.")
     reason: str = Field(description="Why fewer: Algorithm 1 or 2 left phases empty, the clean-up took "
-                        "regions, or no region could be split further (docs/method.md §7).")
+                        "regions, no region could be split further, or the clean-up after three rounds of splitting back "
+                        "left a region short of min_region_points again (docs/method.md §7).")
 
 
 class Segmentation(BaseModel):

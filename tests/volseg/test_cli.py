@@ -211,6 +211,25 @@ def test_regions_split_back_to_a_given_k_are_each_one_coherent_part(tmp_path):
     assert f"{counts.size} regions (" in r.stdout and f"in {counts.size} coherent parts" in r.stdout, r.stdout
 
 
+
+def test_the_split_back_has_another_go_when_the_clean_up_takes_a_region_it_made(tmp_path):
+    """The bunny with ``--regions 23 --min-region-points 100``: the split back reaches 23, but the
+    clean-up after it leaves one new region below 100 points, and the merge of small regions takes it.
+    That used to end there with 22 regions and the claim that no region could be split further — with
+    a region of 689 points left whole.  Now the split back goes again (at most three rounds): 23
+    regions, each one connected piece of at least 100 points, and no warning of a short K."""
+    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
+    out = tmp_path / "twenty-three.ply"
+    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "23", "--min-region-points", "100")
+    assert r.returncode == 0, r.stderr
+    vertex = plyfile.PlyData.read(str(out))["vertex"]
+    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
+    labels = np.asarray(vertex["label"]).astype(np.int64)
+    counts = np.bincount(labels)
+    assert counts.size == 23 and counts.min() >= 100, counts
+    assert _pieces_per_label(points, labels).tolist() == [1] * 23
+    assert "regions asked for" not in r.stderr and "23 regions (" in r.stdout, (r.stdout, r.stderr)
+
 def test_help_shows_each_default_once_and_never_none_or_false():
     """Every command's --help gives an option's default where it has one (the value the
     parameters' own defaults hold), never "(default: None)" for a default worked out at run time

@@ -416,11 +416,20 @@ def _summed(first: dict, then: dict, keys: Sequence[str]) -> dict:
     return {**first, **{key: first[key] + then[key] for key in keys}}
 
 
-def _regions_short(params: SegmentationParams, n_regions: int, phases: int | None) -> dict | None:
+#: how often :func:`_finish` splits back to a given K when the clean-up after a split back left a
+#: region short of ``min_region_points`` and the merge of small regions took it again
+_SPLIT_BACK_ROUNDS = 3
+
+
+def _regions_short(params: SegmentationParams, n_regions: int, phases: int | None,
+                   merged_last: bool = False) -> dict | None:
     """Why a given K came out with fewer regions (``stats.regions_short``); None when it did not.
 
     ``phases`` is the number of phases Algorithm 1 or 2 left non-empty (None for recursive
     splits, which split back to K where the clean-up took regions, see :func:`split_regions_to_k`).
+    ``merged_last``: the split back's last round ended with the merge of a small region, which the
+    rounds did not make good (:data:`_SPLIT_BACK_ROUNDS`), so that merge, not the split back, has
+    the last word.
     """
     if params.regions == "auto" or n_regions >= int(params.regions):
         return None
@@ -430,6 +439,9 @@ def _regions_short(params: SegmentationParams, n_regions: int, phases: int | Non
                   "(the paper's algorithms are not split back to K; algorithm 'recursive' is)")
     elif phases is not None:
         reason = "the clean-up and the merge of small regions took what Algorithms 1/2 made"
+    elif merged_last:
+        reason = (f"the clean-up after {_SPLIT_BACK_ROUNDS} rounds of splitting back left a region of fewer than "
+                  f"{params.min_region_points} points (min_region_points), which was merged")
     else:
         # the split back to K (split_regions_to_k) decides last, and it is bound by min_region_points only
         reason = (f"no region could be split further into parts of at least {params.min_region_points} points "
@@ -479,22 +491,31 @@ def _finish(
     cleanup["scope"] = params.cleanup_scope
     # the clean-up can leave a region that was scattered in pieces smaller than min_region_points
     sorted_labels, distinct, small_after = _merge_small(ctx, params, sorted_labels, distinct)
+    merged_last = False  # whether the last word on a given K was the merge of small regions
     if solve["algorithm"] == "recursive" and params.regions != "auto":
         final_splits = 0
-        if sorted_labels.max() + 1 < params.regions:
+        for _ in range(_SPLIT_BACK_ROUNDS):
+            if sorted_labels.max() + 1 >= params.regions:
+                break
             # what the clean-up and the merge of small regions took from a given K, split back
-            sorted_labels, distinct, final_splits = split_regions_to_k(
+            sorted_labels, distinct, splits = split_regions_to_k(
                 sorted_labels, distinct, ctx.point_nodes, feats, ctx.node_graph, int(params.regions),
                 params.min_region_points)
-        if final_splits and cleaning:
+            final_splits += splits
+            if not (splits and cleaning):
+                break
             # the points of a region split back go with their nearest nodes, and a few of them can lie
             # apart from the rest on the points' graph: the clean-up once more, for those
             distinct, again = clean(distinct)
             cleanup = dict(_summed(cleanup, again, ("merged_pieces", "merged_points", "rounds")),
                            pieces=again["pieces"])
-            # and should that leave a region short of min_region_points, it is merged as before
+            # and should that leave a region short of min_region_points, it is merged as before, and
+            # the split back has another go at the region it took
             sorted_labels, distinct, small_last = _merge_small(ctx, params, sorted_labels, distinct)
             small_after = _summed(small_after, small_last, _SMALL_REGION_COUNTS)
+            merged_last = small_last["merged"] > 0
+            if not merged_last:
+                break
         solve = dict(solve, fixed_k=dict(solve.get("fixed_k") or {}, final_splits=final_splits))
     small_regions = _summed(small_before, small_after, _SMALL_REGION_COUNTS)
     node_labels = _in_eigen_order(ctx, sorted_labels)
@@ -520,7 +541,7 @@ def _finish(
                 "mean_F": [float(v) for v in feats[sel].mean(axis=0)],
             }
         )
-    short = _regions_short(params, n_regions, phases)
+    short = _regions_short(params, n_regions, phases, merged_last)
     if short is not None:
         log.warning("segmentation: %d of the %d regions asked for: %s", n_regions, params.regions, short["reason"])
     stats = {
