@@ -281,18 +281,19 @@ def test_redis_restarted_while_jobs_are_queued_and_running(tmp_path):
     try:
         svc_proc.start()
         c = svc_proc.client(timeout=20)
-        ids, cids = [], []
-        for seed, spec in ((601, SLOW_SPEC), (602, live.SMALL_SPEC), (603, live.SMALL_SPEC)):
-            data, _ = live.dumbbell_ply(2000, seed=seed)
-            cid = c.post("/v1/clouds", files={"file": (f"r{seed}.ply", data)}).json()["id"]
-            cids.append(cid)
+        # the clouds first, then the jobs one after the other: on a loaded machine the uploads took
+        # long enough for the first job to finish before the third was queued
+        cids = [c.post("/v1/clouds", files={"file": (f"r{seed}.ply", live.dumbbell_ply(2000, seed=seed)[0])}).json()["id"]
+                for seed in (601, 602, 603)]
+        ids = []
+        for cid, spec in zip(cids, (SLOW_SPEC, live.SMALL_SPEC, live.SMALL_SPEC)):
             r = c.post("/v1/jobs", json={"cloud_id": cid, "spec": spec})
             assert r.status_code == 202, r.text
             ids.append(r.json()["id"])
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:  # the first job in its eigensolve, the others queued
             j = c.get(f"/v1/jobs/{ids[0]}").json()
-            if j["stages"]["eigensolve"]["status"] == "running":
+            if j["stages"]["eigensolve"]["status"] == "running" or j["status"] in ("succeeded", "failed"):
                 break
             time.sleep(0.1)
         assert j["stages"]["eigensolve"]["status"] == "running", j
