@@ -925,6 +925,27 @@ def test_no_region_of_the_automatic_partition_is_left_with_fewer_points_than_a_n
         assert min(r["points"] for r in res.regions) >= 8 and res.stats["small_regions"]["merged"] == 2
 
 
+@pytest.mark.shared_data
+def test_the_split_back_goes_again_when_the_merge_takes_a_region_it_made_and_says_why_it_stops(tmp_path):
+    """PSB Bearing 353 (a CAD mesh of rings, Ω in 14 pieces), far beyond its people's K: the clean-up
+    after the split back leaves a new region short of 8 points and the merge of small regions takes
+    it.  The split back used to stop there, 32 regions for K = 35 and 36, with the claim that no
+    region could be split further.  Now it goes again (at most three rounds): K = 35 is reached, each
+    region of at least 8 points; K = 36 comes out 34, and the reason is the one that stopped it — in
+    its last round no region could be split, not the merge."""
+    from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, _stages, load_models
+
+    model = load_models(shared_path("psb"), ["353"])[0]
+    dens, eig, _ = _stages(model.mesh.vertices, BenchmarkConfig(), StageCache(tmp_path / "cache"))
+    reached, short = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, [35, 36])
+    counts = np.bincount(reached.labels)
+    assert reached.stats["regions_found"] == 35 == counts.size and counts.min() >= 8, counts
+    assert reached.stats["regions_short"] is None
+    assert short.stats["regions_found"] == 34 == np.unique(short.labels).size
+    assert short.stats["regions_short"]["reason"].startswith("no region could be split further into parts of at least 8")
+    assert short.stats["small_regions"]["merged"] > 0  # the merge did take regions on the way
+
+
 def test_every_k_of_the_human_segmentations_of_ant_83_is_reached_with_regions_of_points(tmp_path):
     """PSB Ant 83: four of its human segmentations' K (11, 17, 25, 48) came out one to fifteen regions
     short — the clean-up scattered a region and the merge of small regions took what was left, and at

@@ -502,6 +502,7 @@ def _finish(
                 sorted_labels, distinct, ctx.point_nodes, feats, ctx.node_graph, int(params.regions),
                 params.min_region_points)
             final_splits += splits
+            merged_last = False  # the split back has the last word, unless the merge below takes a region
             if not (splits and cleaning):
                 break
             # the points of a region split back go with their nearest nodes, and a few of them can lie
