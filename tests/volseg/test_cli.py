@@ -192,24 +192,29 @@ def _pieces_per_label(points: np.ndarray, labels: np.ndarray, k: int = 8) -> np.
     return np.bincount(first, minlength=labels.max() + 1)
 
 
+def _segment_bunny(tmp_path: Path, *options: str) -> tuple[subprocess.CompletedProcess, np.ndarray, np.ndarray]:
+    """``volseg segment`` of the bunny ``bun_zipper_res2`` with ``options``: the finished process and the
+    labelled PLY's points and labels, read back with plyfile."""
+    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
+    out = tmp_path / "bunny-labelled.ply"
+    r = _volseg("segment", str(bunny), "-o", str(out), *options)
+    assert r.returncode == 0, r.stderr
+    vertex = plyfile.PlyData.read(str(out))["vertex"]
+    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
+    return r, points, np.asarray(vertex["label"]).astype(np.int64)
+
+
 def test_regions_split_back_to_a_given_k_are_each_one_coherent_part(tmp_path):
     """The bunny with ``--regions 16 --min-region-points 400``: the merge of the small regions leaves 6,
     and the regions split back to reach K used to cut a region across its middle and leave the rest of it
     in pieces on both sides (13 regions in 28 parts, pieces of 1 to 268 grid nodes).  Now what a cut cuts
     off goes with the new region and the clean-up runs once more after the split back: every label of
     the PLY is one connected piece of the points' graph and keeps at least 400 points."""
-    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
-    out = tmp_path / "sixteen.ply"
-    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "16", "--min-region-points", "400")
-    assert r.returncode == 0, r.stderr
-    vertex = plyfile.PlyData.read(str(out))["vertex"]
-    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
-    labels = np.asarray(vertex["label"]).astype(np.int64)
+    r, points, labels = _segment_bunny(tmp_path, "--regions", "16", "--min-region-points", "400")
     counts = np.bincount(labels)
     assert 10 <= counts.size <= 16 and counts.min() >= 400, counts
     assert _pieces_per_label(points, labels).tolist() == [1] * counts.size
     assert f"{counts.size} regions (" in r.stdout and f"in {counts.size} coherent parts" in r.stdout, r.stdout
-
 
 
 def test_the_split_back_has_another_go_when_the_clean_up_takes_a_region_it_made(tmp_path):
@@ -218,17 +223,12 @@ def test_the_split_back_has_another_go_when_the_clean_up_takes_a_region_it_made(
     That used to end there with 22 regions and the claim that no region could be split further — with
     a region of 689 points left whole.  Now the split back goes again (at most three rounds): 23
     regions, each one connected piece of at least 100 points, and no warning of a short K."""
-    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
-    out = tmp_path / "twenty-three.ply"
-    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "23", "--min-region-points", "100")
-    assert r.returncode == 0, r.stderr
-    vertex = plyfile.PlyData.read(str(out))["vertex"]
-    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
-    labels = np.asarray(vertex["label"]).astype(np.int64)
+    r, points, labels = _segment_bunny(tmp_path, "--regions", "23", "--min-region-points", "100")
     counts = np.bincount(labels)
     assert counts.size == 23 and counts.min() >= 100, counts
     assert _pieces_per_label(points, labels).tolist() == [1] * 23
     assert "regions asked for" not in r.stderr and "23 regions (" in r.stdout, (r.stdout, r.stderr)
+
 
 def test_help_shows_each_default_once_and_never_none_or_false():
     """Every command's --help gives an option's default where it has one (the value the
