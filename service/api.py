@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import email.message
 import io
 import json
+import logging
 import math
 import re
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Annotated, Literal
+from urllib.parse import urlencode
 
 import numpy as np
 import redis
@@ -32,6 +35,8 @@ from .jobs import JobRecord, JobStore, new_job_id
 from .problems import Problem, ProblemDetail, spec_validation_error
 from .settings import STAGES, Settings
 from .store import ArtifactNotFound, ArtifactStore, CorruptArtifact
+
+log = logging.getLogger(__name__)
 
 #: Media types of the binary results.
 NPY = "application/x-npy"
@@ -247,6 +252,14 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
     return _cloud_view(cid, svc.store.meta("clouds", cid))
 
 
+def list_upload(svc: Services, cloud_id: str, owner: str) -> None:
+    """Put an uploaded cloud at the top of ``GET /v1/clouds`` (the client's, with API keys)."""
+    try:
+        svc.jobs.index_cloud(cloud_id, owner if _keys_on(svc) else "")
+    except redis.RedisError as exc:  # the cloud is stored; the app indexes it when it starts again
+        log.warning("cloud %s stored but not listed in GET /v1/clouds: %r", cloud_id, exc)
+
+
 def _explain_outliers(points: np.ndarray, exc: Exception) -> Exception:
     """A cloud "collinear" only because a few points lie absurdly far away: say so."""
     pts = np.asarray(points, dtype=np.float64)
@@ -413,6 +426,7 @@ async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, fi
     else:
         data, fmt, name = await _upload_from_request(request, format, filename, "file")
     view = await run_in_threadpool(ingest_cloud, svc, data, fmt, name, client_of(request).owner)
+    await run_in_threadpool(list_upload, svc, view["id"], client_of(request).owner)
     return JSONResponse(view, status_code=201, headers={"Location": view["links"]["self"]})
 
 
@@ -431,6 +445,105 @@ def get_cloud(cloud_id: CloudId, svc: Svc, request: Request) -> dict:
         return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
     except ArtifactNotFound:
         raise Problem(404, f"no cloud {cloud_id}", code="not_found") from None
+
+
+# --------------------------------------------------------------------------- lists
+
+#: Size of a page of ``GET /v1/jobs`` and ``GET /v1/clouds``: the default and the most.
+PAGE_DEFAULT = 20
+PAGE_MAX = 100
+
+Limit = Annotated[int, Query(ge=1, le=PAGE_MAX, description=f"Items per page (1–{PAGE_MAX}).")]
+Cursor = Annotated[
+    str | None,
+    Query(
+        max_length=200,
+        pattern=r"^[A-Za-z0-9_-]+$",
+        description="Where the page starts: the `cursor` of the previous page's `next` URL (opaque).",
+    ),
+]
+
+
+def encode_cursor(score: float, item_id: str) -> str:
+    """The opaque cursor after the item (score, id) of an index: URL-safe base64 of ``score|id``."""
+    return base64.urlsafe_b64encode(f"{score!r}|{item_id}".encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str | None, id_pattern: str) -> tuple[float, str] | None:
+    """(score, id) of a cursor from :func:`encode_cursor`, or a 422 naming ``cursor``."""
+    if cursor is None:
+        return None
+    try:
+        score_text, _, item_id = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode().partition("|")
+        score = float(score_text)
+        if not (math.isfinite(score) and re.fullmatch(id_pattern, item_id)):
+            raise ValueError(cursor)
+    except (ValueError, UnicodeDecodeError):
+        raise Problem(
+            422,
+            "cursor: not a cursor of this list; take it from the `next` URL of the previous page",
+            code="validation_error",
+            errors=[{"field": "cursor", "location": "query", "message": "not a cursor of this list", "type": "value_error"}],
+        ) from None
+    return score, item_id
+
+
+def _page(svc: Services, kind: str, after, limit: int, view, query: dict) -> tuple[list[dict], str | None]:
+    """One page of an index: ``view(id)`` is the item's view or None to leave it out (and, if
+    it is "gone", drop it from the index); returns the views and the next page's URL."""
+    owner = svc.client.owner if _keys_on(svc) and svc.client is not None else None
+    key = svc.jobs.index_key(kind, owner)
+    items: list[dict] = []
+    gone: list[str] = []
+    last = None
+    more = False
+    for item_id, score in svc.jobs.walk_index(key, after, batch=limit + 1):
+        got = view(item_id)
+        if got == "gone":
+            gone.append(item_id)
+            continue
+        if got is None:
+            continue
+        if len(items) == limit:
+            more = True
+            break
+        items.append(got)
+        last = (score, item_id)
+    svc.jobs.prune_index(key, gone)
+    nxt = None
+    if more and last is not None:
+        params = {k: v for k, v in query.items() if v is not None}
+        params.update(limit=limit, cursor=encode_cursor(*last))
+        nxt = f"/v1/{kind}?" + urlencode(params)
+    return items, nxt
+
+
+@router.get(
+    "/v1/clouds",
+    operation_id="list_clouds",
+    response_model=S.CloudList,
+    tags=["clouds"],
+    summary="List the clouds uploaded, the latest upload first",
+    description="With API keys on, the clouds this client uploaded; without, every stored cloud. "
+    "Paged: follow `next` until it is null.",
+    responses=_problems(422, 503),
+)
+def list_clouds(svc: Svc, limit: Limit = PAGE_DEFAULT, cursor: Cursor = None) -> JSONResponse:
+    after = decode_cursor(cursor, S.HEX64)
+    keys_on = _keys_on(svc)
+
+    def view(cloud_id: str):
+        if keys_on and not svc.jobs.owns_cloud(cloud_id, svc.client.owner):
+            return "gone"  # the garbage collection removed it (and its owners)
+        try:
+            return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
+        except ArtifactNotFound:
+            return "gone"
+        except CorruptArtifact:
+            return None  # quarantined on the next read of its arrays; not the list's to drop
+
+    clouds, nxt = _page(svc, "clouds", after, limit, view, {})
+    return JSONResponse({"clouds": clouds, "next": nxt})
 
 
 # --------------------------------------------------------------------------- jobs
@@ -729,6 +842,7 @@ async def submit_job(request: Request, svc: Svc):
         spec = _parse_spec_text(spec_field, svc.settings.max_spec_bytes)
         cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename, client.owner)
         cloud_id = cloud["id"]
+        await run_in_threadpool(list_upload, svc, cloud_id, client.owner)
     elif media == "application/json" or media.endswith("+json") or media == "":
         declared = request.headers.get("content-length", "")
         if declared.isdigit() and int(declared) > svc.settings.max_spec_bytes:  # refuse before reading
@@ -783,6 +897,40 @@ def get_job(job_id: JobId, svc: Svc, request: Request) -> JSONResponse:
     # The hot path of every client's polling: the view is built to the schema (the contract tests
     # check it), so it is sent as it is, without FastAPI validating it again against the model.
     return JSONResponse(_job_view(_job_or_404(svc, job_id, client_of(request))))
+
+
+@router.get(
+    "/v1/jobs",
+    operation_id="list_jobs",
+    response_model=S.JobList,
+    tags=["jobs"],
+    summary="List the jobs, newest first",
+    description="With API keys on, this client's jobs; without, every job. A job stays listed until its "
+    "record expires (`VOLSEG_JOB_TTL`) or it is deleted. Paged: follow `next` until it is null.",
+    responses=_problems(422, 503),
+)
+def list_jobs(
+    svc: Svc,
+    status: Annotated[S.JobStatus | None, Query(description="Only jobs in this state.")] = None,
+    cloud_id: Annotated[str | None, Query(pattern=S.HEX64, description="Only jobs on this cloud.")] = None,
+    limit: Limit = PAGE_DEFAULT,
+    cursor: Cursor = None,
+) -> JSONResponse:
+    after = decode_cursor(cursor, S.JOB_ID)
+    keys_on = _keys_on(svc)
+
+    def view(job_id: str):
+        rec = svc.jobs.get(job_id)
+        if rec is None:
+            return "gone"  # expired or deleted
+        if keys_on and rec.owner != svc.client.owner:
+            return None
+        if (status is not None and rec.status != status) or (cloud_id is not None and rec.cloud_id != cloud_id):
+            return None
+        return _job_view(rec)
+
+    jobs, nxt = _page(svc, "jobs", after, limit, view, {"status": status, "cloud_id": cloud_id})
+    return JSONResponse({"jobs": jobs, "next": nxt})
 
 
 @router.delete(

@@ -12,7 +12,9 @@ from __future__ import annotations
 import logging
 from contextlib import asynccontextmanager
 
+import redis
 from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 
@@ -145,6 +147,12 @@ def create_app(settings: Settings | None = None, *, broker_label: str | None = N
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # jobs and clouds made before the lists existed (or while Redis was away at an upload)
+        try:
+            seen = await run_in_threadpool(services.jobs.rebuild_indexes, services.store)
+            log.debug("list indexes checked: %s", seen)
+        except (redis.RedisError, OSError) as exc:
+            log.warning("could not check the indexes of GET /v1/jobs and /v1/clouds at start-up: %r", exc)
         yield
         try:
             r.close()

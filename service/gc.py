@@ -18,6 +18,8 @@ What expires, and when (settings in docs/service.md, the policy in docs/hardenin
   ``VOLSEG_STALE_JOB_AFTER`` seconds, is marked failed with code ``lost`` — an accepted job
   ends finished or failed with a reason, never pending for ever (e.g. after a Redis restart
   without persistence lost its message, or an API crash between record and message).
+* **The lists' index entries** (``GET /v1/jobs``, ``GET /v1/clouds``) of job records that have
+  expired and of clouds no longer stored (the lists also drop those they meet).
 
 :func:`collect` returns a :class:`Report` of what it found and freed; ``volseg gc``
 (:mod:`service.cli`) prints it (``--json`` for the machine-readable form, ``--dry-run`` to
@@ -56,6 +58,7 @@ class Report:
     bytes_freed: int = 0
     tmp_removed: int = 0
     corrupt_removed: int = 0
+    index_entries_dropped: int = 0
 
     def summary(self) -> str:
         verb = "would free" if self.dry_run else "freed"
@@ -65,6 +68,7 @@ class Report:
             f"{sum(self.artifacts.values())} artifacts: {self.kept_referenced} referenced, {self.kept_recent} recent, "
             f"{n} expired ({', '.join(f'{k} {v}' for k, v in self.deleted.items() if v) or 'none'}); "
             f"{self.tmp_removed} stray temporary and {self.corrupt_removed} quarantined directories; "
+            f"{self.index_entries_dropped} stale list entries; "
             f"{verb} {self.bytes_freed / 2**20:.1f} MiB in {self.seconds:.2f} s"
         )
 
@@ -242,7 +246,22 @@ def collect(
             rep.deleted_keys.append(f"{kind}/{key}")
             rep.bytes_freed += size
 
-    # 3. stray temporary directories and old quarantined artifacts
+    # 3. list entries of expired job records and of clouds no longer stored
+    still_there = {
+        "jobs": lambda ids: jobs.exist(ids),
+        "clouds": lambda ids: [store.exists("clouds", c) for c in ids],
+    }
+    for kind, alive in still_there.items():
+        for key in list(jobs.index_keys(kind)):
+            ids = jobs.r.zrange(key, 0, -1)
+            for start in range(0, len(ids), 500):
+                chunk = ids[start : start + 500]
+                stale = [i for i, ok in zip(chunk, alive(chunk)) if not ok]
+                rep.index_entries_dropped += len(stale)
+                if not dry_run:
+                    jobs.prune_index(key, stale)
+
+    # 4. stray temporary directories and old quarantined artifacts
     for sub, retention, counter in (
         ("tmp", settings.tmp_retention, "tmp_removed"),
         ("corrupt", settings.artifact_retention, "corrupt_removed"),

@@ -21,8 +21,13 @@ hash ``<prefix>:job:<id>`` with flat fields:
 
 Beside the records: ``<prefix>:client:<h>:active`` (a sorted set of the client's queued or
 running job ids, for the per-client limit), ``<prefix>:cloud-owners:<cloud>`` (the set of
-clients that uploaded a cloud, when keys are on) and ``<prefix>:artifact-used`` (a sorted
-set: when each artifact was last asked for by a job, for the retention).
+clients that uploaded a cloud, when keys are on), ``<prefix>:artifact-used`` (a sorted
+set: when each artifact was last asked for by a job, for the retention) and the indexes the
+lists walk (``GET /v1/jobs``, ``GET /v1/clouds``): ``<prefix>:index:<kind>:all`` and, per
+client, ``<prefix>:index:<kind>:owner:<h>`` — sorted sets of job or cloud ids scored by the
+time they were created (a cloud: its last upload), newest first.  An index may hold ids whose
+record has expired or been deleted: the lists skip and drop them (:meth:`JobStore.prune_index`,
+also run by the garbage collection).
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ from .settings import STAGES
 
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL = ("succeeded", "failed", "cancelled")
+#: What the lists' indexes hold (``GET /v1/jobs``, ``GET /v1/clouds``).
+INDEX_KINDS = ("jobs", "clouds")
 STAGE_STATUSES = ("pending", "running", "waiting", "succeeded", "failed", "cancelled")
 #: Share of the whole job's progress each stage stands for.
 STAGE_WEIGHTS = {"density": 0.1, "eigensolve": 0.6, "segmentation": 0.3}
@@ -228,6 +235,8 @@ class JobStore:
         pipe = self.r.pipeline(transaction=True)
         pipe.hset(k, mapping=fields)
         pipe.expire(k, self.ttl)
+        for index in self._index_keys("jobs", owner or ""):
+            pipe.zadd(index, {job_id: now})
         pipe.execute()
 
     def get(self, job_id: str) -> JobRecord | None:
@@ -265,6 +274,13 @@ class JobStore:
             estimate=json.loads(h["estimate"]) if h.get("estimate") else None,
             heartbeat=_f(h.get("heartbeat")),
         )
+
+    def exist(self, job_ids) -> list[bool]:
+        """Whether each job has a record (one pipelined round trip)."""
+        pipe = self.r.pipeline(transaction=False)
+        for jid in job_ids:
+            pipe.exists(self.key(jid)) if is_job_id(jid) else pipe.exists(f"{self.prefix}:job:-")
+        return [bool(n) for n in pipe.execute()]
 
     def status(self, job_id: str) -> str | None:
         return self.r.hget(self.key(job_id), "status")
@@ -329,7 +345,12 @@ class JobStore:
         return res.decode() if isinstance(res, bytes) else (res or "")
 
     def delete(self, job_id: str) -> bool:
-        return bool(self.r.delete(self.key(job_id)))
+        owner = self.r.hget(self.key(job_id), "owner") or ""
+        pipe = self.r.pipeline(transaction=True)
+        pipe.delete(self.key(job_id))
+        for index in self._index_keys("jobs", owner):
+            pipe.zrem(index, job_id)
+        return bool(pipe.execute()[0])
 
     def heartbeat(self, job_id: str) -> bool:
         """Note that a stage of this (live) job is still being worked on."""
@@ -377,6 +398,97 @@ class JobStore:
 
     def forget_artifact(self, kind: str, key: str) -> None:
         self.r.zrem(f"{self.prefix}:artifact-used", f"{kind}:{key}")
+
+    # ------------------------------------------------------------------ the lists' indexes
+    def index_key(self, kind: str, owner: str | None) -> str:
+        """The index of ``kind`` ("jobs" or "clouds") of one client, or of everyone (``owner`` None)."""
+        if kind not in INDEX_KINDS:
+            raise ValueError(kind)
+        if owner is None:
+            return f"{self.prefix}:index:{kind}:all"
+        digest = hashlib.sha256(owner.encode("utf-8")).hexdigest()[:32]
+        return f"{self.prefix}:index:{kind}:owner:{digest}"
+
+    def _index_keys(self, kind: str, owner: str) -> tuple[str, ...]:
+        # every id goes into the index of everyone (the lists without API keys) and, under a key,
+        # into its client's; without keys the owner is "" and the second index would only repeat it
+        return (self.index_key(kind, None), self.index_key(kind, owner)) if owner else (self.index_key(kind, None),)
+
+    def index_cloud(self, cloud_id: str, owner: str, when: float | None = None) -> None:
+        """Put an uploaded cloud at the top of the cloud lists (its own client's and everyone's)."""
+        when = time.time() if when is None else float(when)
+        pipe = self.r.pipeline(transaction=False)
+        for index in self._index_keys("clouds", owner):
+            pipe.zadd(index, {cloud_id: when})
+        pipe.execute()
+
+    def walk_index(self, key: str, after: tuple[float, str] | None = None, *, batch: int = 100):
+        """(id, score) of an index, newest first, strictly after the cursor ``after`` = (score, id).
+
+        The order is (score, id), both falling — Redis's own order for ``ZREVRANGEBYSCORE`` — so it
+        is total and a cursor falls between two ids, never inside a tie.  Each batch starts from
+        the last id it gave, not from an offset, so ids that other requests add or drop meanwhile
+        neither repeat nor hide others.
+        """
+        cursor = after
+        while True:
+            if cursor is None:
+                top, ties = "+inf", 0
+            else:
+                top = repr(cursor[0])
+                ties = int(self.r.zcount(key, top, top))  # ids of the cursor's score, some already given
+            rows = self.r.zrevrangebyscore(key, top, "-inf", start=0, num=batch + ties, withscores=True)
+            fresh = [
+                (m.decode() if isinstance(m, bytes) else m, float(sc))
+                for m, sc in rows
+                if cursor is None or sc < cursor[0] or (m.decode() if isinstance(m, bytes) else m) < cursor[1]
+            ]
+            if not fresh:
+                return
+            yield from fresh
+            cursor = (fresh[-1][1], fresh[-1][0])
+
+    def prune_index(self, key: str, ids) -> int:
+        """Drop ids (whose record is gone) from an index; returns how many were there."""
+        ids = list(ids)
+        return int(self.r.zrem(key, *ids)) if ids else 0
+
+    def index_keys(self, kind: str):
+        """Every index of ``kind`` (SCAN; for the garbage collection)."""
+        yield from self.r.scan_iter(match=f"{self.prefix}:index:{kind}:*", count=1000)
+
+    def rebuild_indexes(self, store) -> dict:
+        """Index every job record and stored cloud that is not indexed yet (records made before the
+        lists existed).  Idempotent (``ZADD NX``); run when the app starts.  Returns the counts seen."""
+        jobs = clouds = 0
+        ids = list(self.iter_ids())
+        for start in range(0, len(ids), 500):
+            chunk = ids[start : start + 500]
+            pipe = self.r.pipeline(transaction=False)
+            for jid in chunk:
+                pipe.hmget(self.key(jid), "owner", "created_at")
+            rows = pipe.execute()
+            pipe = self.r.pipeline(transaction=False)
+            for jid, (owner, created) in zip(chunk, rows):
+                if created is None:
+                    continue
+                for index in self._index_keys("jobs", owner or ""):
+                    pipe.zadd(index, {jid: float(created)}, nx=True)
+                jobs += 1
+            pipe.execute()
+        for cid in store.keys("clouds"):
+            try:
+                created = float(store.meta("clouds", cid).get("created_at") or 0.0)
+            except Exception:  # a corrupt or half-deleted artifact: the lists skip it anyway
+                continue
+            owners = self.r.smembers(f"{self.prefix}:cloud-owners:{cid}") or {""}
+            pipe = self.r.pipeline(transaction=False)
+            for owner in owners:
+                for index in self._index_keys("clouds", owner):
+                    pipe.zadd(index, {cid: created}, nx=True)
+            pipe.execute()
+            clouds += 1
+        return {"jobs": jobs, "clouds": clouds}
 
     def iter_ids(self):
         """Every job id with a record (SCAN; for the garbage collection)."""

@@ -168,6 +168,26 @@ class Job(BaseModel):
     links: dict[str, str] = Field(description="`self`, `cloud`, and the result URLs once they exist.")
 
 
+class JobList(BaseModel):
+    """A page of the client's jobs, newest first (``GET /v1/jobs``)."""
+
+    jobs: list[Job] = Field(description="The jobs of this page, newest first (by `created_at`).")
+    next: str | None = Field(
+        None,
+        description="URL of the next page (the same filters and `limit`, and a `cursor`); null on the last page.",
+        examples=["/v1/jobs?limit=20&cursor=MTczNTczNDQwMC4xMjN8WHEzdjlHMm1OOHNMdzRacjdUYlkxY0tk"],
+    )
+
+
+class CloudList(BaseModel):
+    """A page of the client's clouds, the latest upload first (``GET /v1/clouds``)."""
+
+    clouds: list[Cloud] = Field(description="The clouds of this page, the latest upload first.")
+    next: str | None = Field(
+        None, description="URL of the next page (the same `limit`, and a `cursor`); null on the last page."
+    )
+
+
 class Labels(BaseModel):
     labels: list[int] = Field(description="Region of every input point, in input order; 0 is the largest region.")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -47,3 +48,7 @@ def test_curl_examples_run_as_documented(service, tmp_path: Path, doc: Path):
     vol, header = nrrd.read(str(tmp_path / "mode1.nrrd"), index_order="F")
     assert vol.ndim == 3 and "space origin" in header
     assert '"eigenvalues"' in proc.stdout
+    if doc.name == "service.md":  # the list of the cloud's finished jobs starts with the one just made
+        job_id = json.loads((tmp_path / "job.json").read_text())["id"]
+        listed = json.loads((tmp_path / "jobs.json").read_text())
+        assert listed["jobs"][0]["id"] == job_id and listed["jobs"][0]["status"] == "succeeded"

@@ -137,6 +137,50 @@ def test_clients_see_only_their_own_clouds_and_jobs_but_share_the_cache(keyed):
         assert a.get(f"/v1/jobs/{job_b['id']}").status_code == 404
 
 
+def test_the_lists_hold_only_the_clients_own_jobs_and_clouds(keyed):
+    svc, alice, bob = keyed
+    data, _ = live.dumbbell_ply(1200, seed=72)
+    with _as(svc, alice) as a, _as(svc, bob, header="x-api-key") as b:
+        r = a.post("/v1/clouds", files={"file": ("only-alice.ply", data)})
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        made = []
+        for _ in range(2):
+            r = a.post("/v1/jobs", json={"cloud_id": cid, "spec": live.SMALL_SPEC})
+            assert r.status_code == 202, r.text
+            made.append(r.json()["id"])
+        r = b.post("/v1/clouds", files={"file": ("only-bob.ply", live.dumbbell_ply(1200, seed=73)[0])})
+        assert r.status_code == 201, r.text
+        bob_cloud = r.json()["id"]
+        r = b.post("/v1/jobs", json={"cloud_id": bob_cloud, "spec": live.SMALL_SPEC})
+        assert r.status_code == 202, r.text
+        made_by_bob = r.json()["id"]
+        lists = {}
+        for name, c in (("alice", a), ("bob", b)):
+            lists[name] = (
+                [j["id"] for j in c.get("/v1/jobs?limit=100").json()["jobs"]],
+                [x["id"] for x in c.get("/v1/clouds?limit=100").json()["clouds"]],
+            )
+        assert made[::-1] == lists["alice"][0][:2] and not set(made) & set(lists["bob"][0])
+        assert lists["bob"][0][0] == made_by_bob and made_by_bob not in lists["alice"][0]
+        assert cid in lists["alice"][1] and cid not in lists["bob"][1]
+        assert bob_cloud in lists["bob"][1] and bob_cloud not in lists["alice"][1]
+        for mine, theirs, (job_ids, cloud_ids) in ((a, b, lists["alice"]), (b, a, lists["bob"])):
+            for jid in job_ids:
+                assert mine.get(f"/v1/jobs/{jid}").status_code == 200 and theirs.get(f"/v1/jobs/{jid}").status_code == 404
+            for c in cloud_ids:
+                assert mine.get(f"/v1/clouds/{c}").status_code == 200
+        # alice's cursor in bob's hands walks bob's list, not hers
+        nxt = a.get("/v1/jobs?limit=1").json()["next"]
+        assert nxt is not None
+        assert {j["id"] for j in b.get(nxt).json()["jobs"]} <= set(lists["bob"][0])
+        for c, jid in [(a, j) for j in made] + [(b, made_by_bob)]:  # the next test counts live jobs
+            assert live.wait_job(c, jid)[0]["status"] == "succeeded"
+    with _as(svc, None) as anonymous:
+        for path in ("/v1/jobs", "/v1/clouds"):
+            assert anonymous.get(path).status_code == 401
+
+
 def test_a_client_may_queue_only_so_many_jobs(keyed):
     svc, alice, bob = keyed
     with _as(svc, alice) as a, _as(svc, bob) as b:

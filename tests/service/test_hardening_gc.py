@@ -131,6 +131,26 @@ def test_a_job_whose_message_is_gone_is_marked_lost(env):
     assert jobs.get(busy).status == "running" and jobs.get(fresh).status == "queued"
 
 
+def test_the_lists_lose_the_entries_of_expired_jobs_and_deleted_clouds(env):
+    s, store, jobs, r = env
+    kept_cloud, gone_cloud = _artifact(store, "clouds"), _artifact(store, "clouds")
+    for c in (kept_cloud, gone_cloud):
+        jobs.index_cloud(c, "alice")
+    keys = {"grid": "0" * 64, "eigen": "1" * 64, "segmentation": "2" * 64}
+    kept, expired = _job(jobs, kept_cloud, keys, "succeeded"), _job(jobs, kept_cloud, keys, "succeeded")
+    r.delete(jobs.key(expired))  # what its TTL does; the index cannot know
+    store.delete("clouds", gone_cloud)
+    dry = collect(store, jobs, r, s, dry_run=True)
+    assert dry.index_entries_dropped == 3, dry  # the expired job in one index, the cloud in two
+    assert r.zscore(jobs.index_key("jobs", None), expired) is not None, "a dry run drops nothing"
+    rep = collect(store, jobs, r, s)
+    assert rep.index_entries_dropped == 3 and "3 stale list entries" in rep.summary()
+    assert [i for i, _ in jobs.walk_index(jobs.index_key("jobs", None))] == [kept]
+    for owner in (None, "alice"):
+        assert [i for i, _ in jobs.walk_index(jobs.index_key("clouds", owner))] == [kept_cloud]
+    assert collect(store, jobs, r, s).index_entries_dropped == 0
+
+
 def test_volseg_gc_reports_what_it_would_free(service, first_job):
     """The command against the session server: referenced artifacts are never among the expired."""
     env = {k: v for k, v in service.env.items()}
