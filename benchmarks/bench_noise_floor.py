@@ -74,7 +74,7 @@ def main() -> None:
         share = 100.0 * _mean(r[key]["changed"] for r in results)
         print(f"| its partition at the {key} % noisy points (seed {a.seed}) | {share:.1f} % | "
               + " | ".join(f"{v:.3f}" for v in cells) + " |")
-        print(f"| change | | " + " | ".join(f"{v - c:+.3f}" for v, c in zip(cells, clean)) + " |")
+        print("| change | | " + " | ".join(f"{v - c:+.3f}" for v, c in zip(cells, clean)) + " |")
 
 
 if __name__ == "__main__":

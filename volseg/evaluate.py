@@ -41,8 +41,8 @@ record of every model says which one ran.  See docs/evaluation.md for the number
 
 from __future__ import annotations
 
-import argparse
 import csv
+import importlib.util
 import json
 import logging
 import os
@@ -102,11 +102,7 @@ BENCHMARK_K = 16
 
 def _benchmark_solver() -> str:
     """ARPACK + PARDISO where PARDISO exists: one solver, so a failing model fails fast (no slow fallbacks)."""
-    try:
-        import pypardiso  # noqa: F401
-    except ImportError:
-        return "auto"
-    return "arpack-pardiso"
+    return "arpack-pardiso" if importlib.util.find_spec("pypardiso") is not None else "auto"
 
 
 # ----------------------------------------------------------------------------- data
