@@ -461,6 +461,33 @@ def test_rerun_with_other_modes_shows_cached_stages(session, client):
     assert session.errors == [] and session.foreign() == []
 
 
+def test_a_reload_lists_the_earlier_runs_on_the_cloud_and_shows_one(browser, service, session, client):
+    """The page opened at ?job=<first run> (a reload, a shared link) lists every run on the cloud —
+    from GET /v1/jobs?cloud_id=… — oldest first, and a later run's Show button draws that run."""
+    first = session.job_id
+    cloud_id = client.get(f"/v1/jobs/{first}").json()["cloud_id"]
+    runs = [j["id"] for j in client.get(f"/v1/jobs?cloud_id={cloud_id}").json()["jobs"]][::-1]
+    assert len(runs) >= 2 and runs[0] == first  # the session's first run and the re-run of the test before
+    p = Page(browser, service).open(f"?job={first}")
+    try:
+        pg = p.page
+        pg.wait_for_function("(first) => document.getElementById('view').dataset.job === first", arg=first,
+                             timeout=JOB_TIMEOUT_MS)
+        pg.wait_for_function("(n) => document.querySelectorAll('#history li').length === n", arg=len(runs))
+        items = pg.locator("#history li")
+        assert [items.nth(i).get_attribute("data-job") for i in range(len(runs))] == runs
+        assert items.nth(0).get_attribute("aria-current") == "true"
+        assert "k = 6" in items.nth(0).inner_text() and "modes 1, 2" not in items.nth(0).inner_text()
+        assert "modes 1, 2" in items.nth(1).inner_text() and "cached: density, eigensolve" in items.nth(1).inner_text()
+        items.nth(1).locator("button").click()
+        pg.wait_for_function("(id) => document.getElementById('view').dataset.job === id", arg=runs[1],
+                             timeout=JOB_TIMEOUT_MS)
+        assert pg.get_attribute("#dl-ply", "href") == f"/v1/jobs/{runs[1]}/labels.ply"
+        assert p.errors == [] and p.foreign() == []
+    finally:
+        p.close()
+
+
 def test_readable_at_a_phone_width(browser, service, session, shots):
     p = Page(browser, service, viewport={"width": 375, "height": 740}, device_scale_factor=2, is_mobile=True)
     try:

@@ -233,6 +233,7 @@
     if (!state.cloud || state.cloud.id !== cloud.id) {
       state.runs = [];
       renderHistory();
+      loadRuns(cloud.id);
     }
     state.cloud = cloud;
     $("cloud-name").textContent = name || cloud.filename || "(no name)";
@@ -244,6 +245,22 @@
     $("run").disabled = false;
     $("run-help").textContent = "Runs a job on this cloud. Change the settings and press Segment again "
       + "to compare: stages already computed for this cloud are reused from the cache.";
+  }
+
+  /** The earlier runs on a cloud (GET /v1/jobs?cloud_id=…), so that "Runs on this cloud" holds
+   *  them after a reload, a shared link or the same file uploaded again; oldest first. */
+  async function loadRuns(cloudId) {
+    let listed;
+    try {
+      listed = (await getJSON(`/v1/jobs?cloud_id=${cloudId}&limit=100`)).jobs;
+    } catch (e) {
+      return; // the page's own runs are still listed
+    }
+    if (!state.cloud || state.cloud.id !== cloudId) return; // another cloud meanwhile
+    const known = new Set(state.runs.map((r) => r.job.id));
+    const earlier = listed.filter((job) => !known.has(job.id)).map((job) => ({ job, spec: job.spec }));
+    state.runs = earlier.concat(state.runs).sort((a, b) => Date.parse(a.job.created_at) - Date.parse(b.job.created_at));
+    renderHistory();
   }
 
   function wireUpload() {
@@ -369,7 +386,9 @@
   function startJob(job) {
     rememberJob(job.id);
     state.job = job;
-    state.runs.push({ job, spec: job.spec });
+    const listed = state.runs.find((r) => r.job.id === job.id); // the list of earlier runs may hold it
+    if (listed) listed.job = job;
+    else state.runs.push({ job, spec: job.spec });
     show($("job"), true);
     show($("job-error"), false);
     show($("cancel"), true);
