@@ -25,6 +25,16 @@ def _load_helper(name: str, filename: str):
     return sys.modules[name]
 
 
+#: Test files that take minutes; they run first, so that under pytest-xdist (``-n 2 --dist
+#: loadfile``, pyproject.toml) the other process works through the rest meanwhile instead of
+#: waiting for one of them at the end.
+LONG_FILES = ("test_evaluation_figures.py",)
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in LONG_FILES)  # stable: every file keeps its order
+
+
 _load_helper("volseg_test_live", "live.py")
 SHARED_DATA = _load_helper("volseg_test_shared_data", "shared_data.py").SHARED_DATA
 

@@ -3,7 +3,8 @@
 Runs last in this directory (file name), against the session's live server, with the
 ids of a finished job and its cloud supplied as path parameters so that the result
 endpoints answer 200 with real data and their bodies, media types and headers are
-checked too.  ``DELETE`` gets an unknown id so that it does not remove that job.
+checked too.  ``DELETE`` gets an unknown id in both runs (``KEEP_JOBS``) so that it removes
+no job of the session.
 The checks are the ones that say "no server error" and "conforms to the schema";
 ``positive_data_acceptance`` is left out on purpose: a schema-valid body for
 ``POST /v1/clouds`` is any bytes, and most bytes are rightly refused (400/415/422).
@@ -15,6 +16,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+import httpx
 
 CHECKS = ",".join(
     [
@@ -70,9 +73,19 @@ def _schemathesis(service, tmp_path: Path, config_text: str, mode: str) -> str:
     return summary
 
 
-def test_openapi_contract_random_ids(service, tmp_path: Path):
+#: ``DELETE`` never gets a real id: schemathesis reuses the ids it reads in responses (those of
+#: ``GET /v1/jobs`` among them), and would remove the session's jobs that other tests read.
+KEEP_JOBS = (
+    "\n[[operations]]\n"
+    'include-method = "DELETE"\n'
+    'parameters = { "path.job_id" = "UnknownJobUnknownJob0000" }\n'
+)
+
+
+def test_openapi_contract_random_ids(service, first_job, tmp_path: Path):
     """Positive and negative data with generated ids (mostly 404/422: the error paths)."""
-    _schemathesis(service, tmp_path, "", "all")
+    _schemathesis(service, tmp_path, KEEP_JOBS, "all")
+    assert httpx.get(f"{service.url}/v1/jobs/{first_job['job']['id']}").status_code == 200
 
 
 def test_openapi_contract_real_results(service, first_job, dumbbell_cloud, tmp_path: Path):
@@ -81,12 +94,7 @@ def test_openapi_contract_real_results(service, first_job, dumbbell_cloud, tmp_p
     config = (
         "[parameters]\n"
         f'"path.job_id" = "{job_id}"\n'
-        f'"path.cloud_id" = "{dumbbell_cloud["id"]}"\n'
-        "\n[[operations]]\n"
-        'include-method = "DELETE"\n'
-        'parameters = { "path.job_id" = "UnknownJobUnknownJob0000" }\n'
+        f'"path.cloud_id" = "{dumbbell_cloud["id"]}"\n' + KEEP_JOBS
     )
     _schemathesis(service, tmp_path, config, "positive")
-    import httpx
-
     assert httpx.get(f"{service.url}/v1/jobs/{job_id}/labels").status_code == 200
