@@ -488,9 +488,13 @@ def decode_cursor(cursor: str | None, id_pattern: str) -> tuple[float, str] | No
     return score, item_id
 
 
+#: What a list's ``view`` returns for an id whose job or cloud no longer exists (dropped from the index).
+GONE = object()
+
+
 def _page(svc: Services, kind: str, after, limit: int, view, query: dict) -> tuple[list[dict], str | None]:
-    """One page of an index: ``view(id)`` is the item's view or None to leave it out (and, if
-    it is "gone", drop it from the index); returns the views and the next page's URL."""
+    """One page of an index from the cursor ``after``: ``view(id)`` is the item's view, None to
+    leave it out (a filter), or :data:`GONE`; returns the views and the next page's URL."""
     owner = svc.client.owner if _keys_on(svc) and svc.client is not None else None
     key = svc.jobs.index_key(kind, owner)
     items: list[dict] = []
@@ -499,7 +503,7 @@ def _page(svc: Services, kind: str, after, limit: int, view, query: dict) -> tup
     more = False
     for item_id, score in svc.jobs.walk_index(key, after, batch=limit + 1):
         got = view(item_id)
-        if got == "gone":
+        if got is GONE:
             gone.append(item_id)
             continue
         if got is None:
@@ -534,11 +538,11 @@ def list_clouds(svc: Svc, limit: Limit = PAGE_DEFAULT, cursor: Cursor = None) ->
 
     def view(cloud_id: str):
         if keys_on and not svc.jobs.owns_cloud(cloud_id, svc.client.owner):
-            return "gone"  # the garbage collection removed it (and its owners)
+            return GONE  # the garbage collection removed it (and its owners)
         try:
             return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
         except ArtifactNotFound:
-            return "gone"
+            return GONE
         except CorruptArtifact:
             return None  # quarantined on the next read of its arrays; not the list's to drop
 
@@ -922,7 +926,7 @@ def list_jobs(
     def view(job_id: str):
         rec = svc.jobs.get(job_id)
         if rec is None:
-            return "gone"  # expired or deleted
+            return GONE  # expired or deleted
         if keys_on and rec.owner != svc.client.owner:
             return None
         if (status is not None and rec.status != status) or (cloud_id is not None and rec.cloud_id != cloud_id):

@@ -92,13 +92,23 @@ def test_keys_are_hashed_at_rest(keyed):
             assert alice.encode() not in data and bob.encode() not in data, p
 
 
+def _upload(c: httpx.Client, name: str, data: bytes) -> str:
+    r = c.post("/v1/clouds", files={"file": (name, data)})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _submit(c: httpx.Client, cloud_id: str, spec: dict = live.SMALL_SPEC) -> str:
+    r = c.post("/v1/jobs", json={"cloud_id": cloud_id, "spec": spec})
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
 def test_clients_see_only_their_own_clouds_and_jobs_but_share_the_cache(keyed):
     svc, alice, bob = keyed
     data, _ = live.dumbbell_ply(1500, seed=71)
     with _as(svc, alice) as a, _as(svc, bob, header="x-api-key") as b:
-        r = a.post("/v1/clouds", files={"file": ("mine.ply", data)})
-        assert r.status_code == 201, r.text
-        cid = r.json()["id"]
+        cid = _upload(a, "mine.ply", data)
         assert a.get(f"/v1/clouds/{cid}").status_code == 200
         unknown = b.get("/v1/clouds/" + "1" * 64)
         theirs = b.get(f"/v1/clouds/{cid}")
@@ -139,22 +149,11 @@ def test_clients_see_only_their_own_clouds_and_jobs_but_share_the_cache(keyed):
 
 def test_the_lists_hold_only_the_clients_own_jobs_and_clouds(keyed):
     svc, alice, bob = keyed
-    data, _ = live.dumbbell_ply(1200, seed=72)
     with _as(svc, alice) as a, _as(svc, bob, header="x-api-key") as b:
-        r = a.post("/v1/clouds", files={"file": ("only-alice.ply", data)})
-        assert r.status_code == 201, r.text
-        cid = r.json()["id"]
-        made = []
-        for _ in range(2):
-            r = a.post("/v1/jobs", json={"cloud_id": cid, "spec": live.SMALL_SPEC})
-            assert r.status_code == 202, r.text
-            made.append(r.json()["id"])
-        r = b.post("/v1/clouds", files={"file": ("only-bob.ply", live.dumbbell_ply(1200, seed=73)[0])})
-        assert r.status_code == 201, r.text
-        bob_cloud = r.json()["id"]
-        r = b.post("/v1/jobs", json={"cloud_id": bob_cloud, "spec": live.SMALL_SPEC})
-        assert r.status_code == 202, r.text
-        made_by_bob = r.json()["id"]
+        cid = _upload(a, "only-alice.ply", live.dumbbell_ply(1200, seed=72)[0])
+        made = [_submit(a, cid) for _ in range(2)]
+        bob_cloud = _upload(b, "only-bob.ply", live.dumbbell_ply(1200, seed=73)[0])
+        made_by_bob = _submit(b, bob_cloud)
         lists = {}
         for name, c in (("alice", a), ("bob", b)):
             lists[name] = (
