@@ -651,6 +651,8 @@ def _read_off(data: bytes, max_points: int | None):
         log.warning("OFF announces %d faces but has only %d face lines; faces are ignored anyway",
                     n_faces, len(rest) - n_vertices)
     contents = [c for _, c in vertex_lines]
+    if not contents:  # "0 0 0": nothing for loadtxt to read (it would only warn); refused below as no points
+        return _as_points(np.empty((0, 3))), None, lambda i: f"line {counts_line}"
     try:
         table = np.loadtxt(contents, dtype=np.float64, usecols=(0, 1, 2), comments=None, ndmin=2)
     except ValueError as exc:

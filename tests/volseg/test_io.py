@@ -7,6 +7,7 @@ import io
 import logging
 import time
 import tracemalloc
+import warnings
 
 import numpy as np
 import plyfile
@@ -409,6 +410,11 @@ def test_empty_input():
         read_cloud(b"")
     with pytest.raises(ParseError, match="no data lines"):
         read_cloud(b"\n  \n# only a comment\n", "xyz")
+    # an OFF of no vertices: the clear refusal, and no warning of numpy's on the way (filterwarnings)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(DegenerateInput, match="contains no points"):
+            read_cloud(b"OFF\n0 0 0\n", filename="empty.off")
 
 
 def test_random_bytes():
