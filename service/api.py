@@ -478,7 +478,7 @@ def decode_cursor(cursor: str | None, id_pattern: str) -> tuple[float, str] | No
         score = float(score_text)
         if not (math.isfinite(score) and re.fullmatch(id_pattern, item_id)):
             raise ValueError(cursor)
-    except (ValueError, UnicodeDecodeError):
+    except ValueError:  # binascii.Error and UnicodeDecodeError among them
         raise Problem(
             422,
             "cursor: not a cursor of this list; take it from the `next` URL of the previous page",
@@ -591,11 +591,15 @@ def _job_view(rec: JobRecord) -> dict:
 
 def _job_or_404(svc: Services, job_id: str, client: Client | None = None) -> JobRecord:
     """The job, or 404 — also when it belongs to another client (ids cannot be probed)."""
-    client = client or svc.client
     rec = svc.jobs.get(job_id)
-    if rec is None or (client is not None and _keys_on(svc) and rec.owner != client.owner):
+    if rec is None or not _visible(svc, rec, client or svc.client):
         raise Problem(404, f"no job {job_id}", code="not_found")
     return rec
+
+
+def _visible(svc: Services, rec: JobRecord, client: Client | None) -> bool:
+    """Whether the client may see the job: with API keys, only its own."""
+    return client is None or not _keys_on(svc) or rec.owner == client.owner
 
 
 def _no_cloud(cloud_id: str) -> Problem:
@@ -921,13 +925,12 @@ def list_jobs(
     cursor: Cursor = None,
 ) -> JSONResponse:
     after = decode_cursor(cursor, S.JOB_ID)
-    keys_on = _keys_on(svc)
 
     def view(job_id: str):
         rec = svc.jobs.get(job_id)
         if rec is None:
             return GONE  # expired or deleted
-        if keys_on and rec.owner != svc.client.owner:
+        if not _visible(svc, rec, svc.client):
             return None
         if (status is not None and rec.status != status) or (cloud_id is not None and rec.cloud_id != cloud_id):
             return None

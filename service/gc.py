@@ -248,7 +248,7 @@ def collect(
 
     # 3. list entries of expired job records and of clouds no longer stored
     still_there = {
-        "jobs": lambda ids: jobs.exist(ids),
+        "jobs": jobs.exist,
         "clouds": lambda ids: [store.exists("clouds", c) for c in ids],
     }
     for kind, alive in still_there.items():

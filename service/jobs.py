@@ -278,8 +278,8 @@ class JobStore:
     def exist(self, job_ids) -> list[bool]:
         """Whether each job has a record (one pipelined round trip)."""
         pipe = self.r.pipeline(transaction=False)
-        for jid in job_ids:
-            pipe.exists(self.key(jid)) if is_job_id(jid) else pipe.exists(f"{self.prefix}:job:-")
+        for jid in job_ids:  # not self.key(): an id no record could have is simply not there
+            pipe.exists(f"{self.prefix}:job:{jid}")
         return [bool(n) for n in pipe.execute()]
 
     def status(self, job_id: str) -> str | None:
@@ -438,11 +438,8 @@ class JobStore:
                 top = repr(cursor[0])
                 ties = int(self.r.zcount(key, top, top))  # ids of the cursor's score, some already given
             rows = self.r.zrevrangebyscore(key, top, "-inf", start=0, num=batch + ties, withscores=True)
-            fresh = [
-                (m.decode() if isinstance(m, bytes) else m, float(sc))
-                for m, sc in rows
-                if cursor is None or sc < cursor[0] or (m.decode() if isinstance(m, bytes) else m) < cursor[1]
-            ]
+            rows = [(m.decode() if isinstance(m, bytes) else m, float(sc)) for m, sc in rows]
+            fresh = [(m, sc) for m, sc in rows if cursor is None or sc < cursor[0] or m < cursor[1]]
             if not fresh:
                 return
             yield from fresh
@@ -476,7 +473,15 @@ class JobStore:
                     pipe.zadd(index, {jid: float(created)}, nx=True)
                 jobs += 1
             pipe.execute()
-        for cid in store.keys("clouds"):
+        # an upload indexes its cloud for everyone and its client at once, so a cloud in the index of
+        # everyone is indexed: only the others cost a read of their meta (at every start-up)
+        cloud_ids = store.keys("clouds")
+        pipe = self.r.pipeline(transaction=False)
+        for cid in cloud_ids:
+            pipe.zscore(self.index_key("clouds", None), cid)
+        for cid, score in zip(cloud_ids, pipe.execute()):
+            if score is not None:
+                continue
             try:
                 created = float(store.meta("clouds", cid).get("created_at") or 0.0)
             except Exception:  # a corrupt or half-deleted artifact: the lists skip it anyway

@@ -416,6 +416,9 @@ def test_a_process_killed_during_a_write_leaves_nothing_readable(tmp_path):
         def index_keys(self, kind):
             return iter(())
 
+        def exist(self, job_ids):
+            return [False for _ in job_ids]
+
     report = collect(store, NoJobs(), None, s, now=time.time() + 3600)
     assert report.tmp_removed == 1 and report.bytes_freed > 0
     assert list((store.root / "tmp").iterdir()) == []
