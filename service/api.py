@@ -59,6 +59,14 @@ _CONTENT_TYPE_FORMATS = {
     "application/x-off": "off",
     "text/x-xyz": "xyz",
     "chemical/x-xyz": "xyz",
+    "model/obj": "obj",
+    "model/stl": "stl",
+    "model/x.stl-binary": "stl",
+    "model/x.stl-ascii": "stl",
+    "application/sla": "stl",
+    "application/vnd.ms-pki.stl": "stl",
+    "application/vnd.las": "las",
+    "application/vnd.laszip": "laz",
 }
 _NEUTRAL_CONTENT_TYPES = {"application/octet-stream", "text/plain", ""}
 
@@ -387,8 +395,8 @@ FormatHint = Annotated[
     str | None,
     Query(
         pattern=r"^[A-Za-z0-9]{1,10}$",
-        description="Format of the cloud: ply, xyz, txt, csv, off or npy (default: from the filename, else the "
-        "content). Another value is a 415.",
+        description="Format of the cloud: ply, xyz, txt, csv, off, npy, obj, stl, pcd, las or laz (default: from "
+        "the Content-Type, else the filename, else the content). Another value is a 415.",
     ),
 ]
 FilenameHint = Annotated[

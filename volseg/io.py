@@ -1,4 +1,4 @@
-"""Reading point clouds: PLY, XYZ/TXT/CSV, OFF and NPY into one :class:`PointCloud`.
+"""Reading point clouds: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD and LAS/LAZ into one :class:`PointCloud`.
 
 Every reader follows the same rules:
 
@@ -12,7 +12,13 @@ Every reader follows the same rules:
 
 PLY is parsed with ``plyfile``; only the elements up to and including ``vertex`` are
 read, so faces and other elements (Stanford's ``range_grid``) cost nothing and may
-have any layout.
+have any layout.  Of a mesh (PLY, OFF, OBJ, STL) the vertices are the points: OBJ's
+``v`` lines in file order, STL's triangle corners merged into distinct vertices in the
+order they first appear (an STL stores every corner once per triangle).  PCL's PCD
+(ASCII, binary and binary_compressed) is decoded with ``pypcd4`` and LAS/LAZ with
+``laspy`` (LAZ through its ``lazrs`` backend), each after the header's counts and the
+data's size have been checked here; their scalar fields (PCD) and dimensions (LAS:
+intensity, classification, colour, ...) become the properties.
 """
 
 from __future__ import annotations
@@ -34,15 +40,14 @@ from .errors import DegenerateInput, InputError, LimitExceeded, ParseError, Unsu
 
 log = logging.getLogger(__name__)
 
-SUPPORTED_FORMATS = ("ply", "xyz", "txt", "csv", "off", "npy")
+SUPPORTED_FORMATS = ("ply", "xyz", "txt", "csv", "off", "npy", "obj", "stl", "pcd", "las", "laz")
 
 _SUFFIX_FORMATS = {f".{fmt}": fmt for fmt in SUPPORTED_FORMATS}
 # Suffixes we recognise but do not read: better a clear refusal than a sniffing guess.
 _UNSUPPORTED_SUFFIXES = {
     ".gz": "compressed input", ".zip": "compressed input", ".bz2": "compressed input",
     ".xz": "compressed input", ".zst": "compressed input", ".7z": "compressed input",
-    ".npz": "NPZ archives", ".pcd": "PCD", ".las": "LAS", ".laz": "LAZ", ".e57": "E57",
-    ".obj": "OBJ", ".stl": "STL", ".vtk": "VTK", ".vtp": "VTK XML", ".ptx": "PTX",
+    ".npz": "NPZ archives", ".e57": "E57", ".vtk": "VTK", ".vtp": "VTK XML", ".ptx": "PTX",
     ".pts": "PTS", ".glb": "glTF", ".gltf": "glTF", ".xyzrgb": "XYZRGB",
     # volume meshes (libigl's tutorial data has .mesh): their text would otherwise be read as columns
     ".mesh": "MEDIT meshes", ".msh": "Gmsh meshes", ".wrl": "VRML", ".dae": "COLLADA", ".fbx": "FBX",
@@ -56,6 +61,10 @@ _OFF_KEYWORD = re.compile(r"^(ST)?(C)?(N)?(4)?(n)?OFF$")
 # not a PLY file we want, and the bound keeps a header-less blob from being scanned.
 _MAX_PLY_HEADER_BYTES = 1 << 20
 _SNIFF_BYTES = 4096
+# Statements an OBJ file starts with (vertices, groups, materials, ...), which no column of numbers does.
+_OBJ_KEYWORDS = frozenset({"v", "vn", "vt", "vp", "f", "l", "p", "o", "g", "s", "mtllib", "usemtl"})
+# A PCD header: comment lines, then VERSION (or FIELDS, where a writer leaves VERSION out).
+_PCD_HEADER = re.compile(rb"\A\s*(?:#[^\n]*\n\s*)*(?:VERSION|FIELDS)\s")
 
 RowWhere = Callable[[int], str]
 
@@ -71,9 +80,11 @@ class PointCloud:
     properties : numpy structured array or None
         For PLY input every vertex property (x, y, z included) with its original
         type in native byte order, N rows; for text and NPY input with more than
-        three columns the columns as float fields ``x, y, z, <name>...``; else None.
+        three columns the columns as float fields ``x, y, z, <name>...``; for PCD its
+        scalar fields, for LAS/LAZ x, y, z (scaled, float64) and every other
+        dimension; else None (OFF, OBJ, STL).
     format : str
-        The format that was read ('ply', 'xyz', 'txt', 'csv', 'off' or 'npy').
+        The format that was read (one of :data:`SUPPORTED_FORMATS`).
     source : str or None
         The path or filename the cloud came from, if known.
     """
@@ -110,10 +121,11 @@ def read_cloud(
     ----------
     source : path or bytes
         A file path (``str`` or ``os.PathLike``) or the file's content.
-    format : {'ply', 'xyz', 'txt', 'csv', 'off', 'npy'}, optional
+    format : {'ply', 'xyz', 'txt', 'csv', 'off', 'npy', 'obj', 'stl', 'pcd', 'las', 'laz'}, optional
         Overrides detection. Without it the suffix of ``filename`` (or of the path)
-        decides, and without a known suffix the content is sniffed: PLY magic,
-        ``OFF`` keyword, NumPy magic, else text columns.
+        decides, and without a known suffix the content is sniffed: PLY, NumPy and
+        LAS magic, a binary STL's size, a PCD header, the ``OFF``, ``solid`` (ASCII
+        STL) or OBJ keywords, else text columns.
     filename : str, optional
         Name of the upload when ``source`` is bytes; used for the suffix and as
         :attr:`PointCloud.source`.
@@ -203,7 +215,8 @@ def _choose_format(data: bytes, format: str | None, name: str | None) -> str:
     sniffed = _sniff_format(data)
     if sniffed is None:
         raise UnsupportedFormat(
-            "unrecognised content: not PLY, OFF or NPY, and not text columns of numbers", where="file"
+            "unrecognised content: not PLY, OFF, NPY, OBJ, STL, PCD or LAS, and not text columns of numbers",
+            where="file",
         )
     return sniffed
 
@@ -223,7 +236,15 @@ def _sniff_format(data: bytes) -> str | None:
         return "npy"
     if data[:4] in (b"ply\n", b"ply\r"):
         return "ply"
+    if data.startswith(b"LASF"):
+        return "laz" if _las_is_compressed(data) else "las"
+    # Before the text test: a binary STL's header may say "solid" (SolidWorks writes that).
+    if _is_binary_stl(data):
+        return "stl"
     head = data[:_SNIFF_BYTES]
+    # A binary PCD has a text header and NUL bytes after it.
+    if _PCD_HEADER.match(head):
+        return "pcd"
     if b"\x00" in head:
         return None
     try:
@@ -233,7 +254,13 @@ def _sniff_format(data: bytes) -> str | None:
     for line in text.splitlines():
         content = line.split("#", 1)[0].split()
         if content:
-            return "off" if _OFF_KEYWORD.match(content[0]) else "xyz"
+            if _OFF_KEYWORD.match(content[0]):
+                return "off"
+            if content[0] == "solid":
+                return "stl"
+            if content[0] in _OBJ_KEYWORDS:
+                return "obj"
+            return "xyz"
     return "xyz"
 
 
@@ -656,7 +683,7 @@ def _read_off(data: bytes, max_points: int | None):
     try:
         table = np.loadtxt(contents, dtype=np.float64, usecols=(0, 1, 2), comments=None, ndmin=2)
     except ValueError as exc:
-        raise _locate_off_error(vertex_lines, exc) from exc
+        raise _locate_vertex_error(vertex_lines, exc, "OFF") from exc
     line_numbers = np.array([n for n, _ in vertex_lines])
     return _as_points(table), None, lambda i: f"line {line_numbers[i]}"
 
@@ -675,15 +702,16 @@ def _off_counts(tokens: list[str], line: int) -> tuple[int, int]:
     return n_vertices, n_faces
 
 
-def _locate_off_error(vertex_lines, exc: Exception) -> ParseError:
+def _locate_vertex_error(vertex_lines, exc: Exception, fmt: str, form: str = "x y z") -> ParseError:
+    """The first vertex line (number, content after any keyword) of a mesh file that fails to parse."""
     for k, (number, content) in enumerate(vertex_lines):
         fields = content.split()
         if len(fields) < 3:
-            return ParseError(f"vertex {k}: expected x y z, found {len(fields)} values", where=f"line {number}")
+            return ParseError(f"vertex {k}: expected {form}, found {len(fields)} values", where=f"line {number}")
         for field in fields[:3]:
             if not _is_number(field):
                 return ParseError(f"vertex {k}: cannot read {field!r} as a number", where=f"line {number}")
-    return ParseError(f"malformed OFF vertex data: {exc}", where="file")
+    return ParseError(f"malformed {fmt} vertex data: {exc}", where="file")
 
 
 # --------------------------------------------------------------------------- NPY
@@ -736,6 +764,321 @@ def _npy_header(stream: io.BytesIO) -> tuple[tuple[int, ...], np.dtype, int]:
     return tuple(int(v) for v in shape), dtype, stream.tell()
 
 
+# --------------------------------------------------------------------------- OBJ
+
+
+def _read_obj(data: bytes, max_points: int | None):
+    """The ``v x y z [w | r g b]`` lines of a Wavefront OBJ, in file order; the rest is ignored."""
+    # (line number, what follows the "v") of every vertex statement
+    vertex_lines = [(number, words[1] if len(words) > 1 else "")
+                    for number, content in _significant_lines(_decode_text(data))
+                    for words in [content.split(None, 1)] if words[0] == "v"]
+    _check_count(len(vertex_lines), max_points, where="file")
+    if not vertex_lines:  # refused by read_cloud as no points
+        return _as_points(np.empty((0, 3))), None, lambda i: "file"
+    try:
+        table = np.loadtxt([rest for _, rest in vertex_lines], dtype=np.float64, usecols=(0, 1, 2), comments=None,
+                           ndmin=2)
+    except ValueError as exc:
+        raise _locate_vertex_error(vertex_lines, exc, "OBJ", "'v x y z'") from exc
+    line_numbers = np.array([number for number, _ in vertex_lines])
+    return _as_points(table), None, lambda i: f"line {line_numbers[i]}"
+
+
+# --------------------------------------------------------------------------- STL
+
+# One triangle of a binary STL: normal, three corners, attribute byte count (50 bytes).
+_STL_TRIANGLE = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
+_STL_HEADER_BYTES = 84
+
+
+def _is_binary_stl(data: bytes) -> bool:
+    """80-byte header, uint32 triangle count, 50 bytes per triangle: the size says it all."""
+    if len(data) < _STL_HEADER_BYTES:
+        return False
+    count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+    return len(data) == _STL_HEADER_BYTES + count * _STL_TRIANGLE.itemsize
+
+
+def _read_stl(data: bytes, max_points: int | None):
+    """The distinct corners of an STL's triangles, in the order they first appear."""
+    if _is_binary_stl(data):
+        count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+        triangles = np.frombuffer(data, dtype=_STL_TRIANGLE, count=count, offset=_STL_HEADER_BYTES)
+        corners = triangles["corners"].reshape(-1, 3)
+        corner_where = lambda k: f"triangle {k // 3}"  # noqa: E731 - tiny closure
+    elif data.lstrip()[:5].lower() == b"solid" and b"\x00" not in data[:_SNIFF_BYTES]:
+        corners, corner_lines = _stl_ascii_corners(data)
+        corner_where = lambda k: f"line {corner_lines[k]}"  # noqa: E731
+    else:
+        size = len(data)
+        announced = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0]) if size >= _STL_HEADER_BYTES else None
+        detail = (f"its header announces {announced} triangles ({_STL_HEADER_BYTES + 50 * announced} bytes) "
+                  f"but the file has {size} bytes" if announced is not None else f"the file has only {size} bytes")
+        raise ParseError(f"not an STL: an ASCII STL starts with 'solid', and as a binary STL {detail} "
+                         "(truncated?)", where="header")
+    first = _first_appearances(corners)
+    _check_count(first.size, max_points, where="file")
+    points = _as_points(corners[first])
+    return points, None, lambda i: corner_where(int(first[i]))
+
+
+def _stl_ascii_corners(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of an ASCII STL (its ``vertex x y z`` lines) and their line numbers."""
+    lines = _decode_text(data).splitlines()
+    corner_lines = [(number, line) for number, line in enumerate(lines, start=1)
+                    if line.lstrip()[:6].lower() == "vertex"]
+    if len(corner_lines) % 3:
+        raise ParseError(f"the ASCII STL has {len(corner_lines)} vertex lines, not three per facet",
+                         where=f"line {corner_lines[-1][0]}")
+    contents = [line.split(None, 1)[1] if len(line.split(None, 1)) > 1 else "" for _, line in corner_lines]
+    if not contents:
+        return np.empty((0, 3)), np.empty(0, dtype=int)
+    try:
+        corners = np.loadtxt(contents, dtype=np.float64, comments=None, ndmin=2)
+    except ValueError as exc:
+        for number, content in zip((n for n, _ in corner_lines), contents):
+            fields = content.split()
+            if len(fields) != 3 or not all(_is_number(f) for f in fields):
+                raise ParseError(f"expected 'vertex x y z', found {content.strip()[:60]!r}",
+                                 where=f"line {number}") from exc
+        raise ParseError(f"malformed ASCII STL vertex data: {exc}", where="file") from exc
+    if corners.shape[1] != 3:
+        raise ParseError(f"expected 'vertex x y z', found {corners.shape[1]} values", where=f"line {corner_lines[0][0]}")
+    return corners, np.array([number for number, _ in corner_lines])
+
+
+def _first_appearances(corners: np.ndarray) -> np.ndarray:
+    """Index of the first corner of every distinct position, in the order of those indices."""
+    if corners.shape[0] == 0:
+        return np.empty(0, dtype=np.int64)
+    # -0.0 and 0.0 are one position; the bytes of the rows tell the rest apart exactly.
+    rows = np.ascontiguousarray(corners + 0.0)
+    keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * 3))).ravel()
+    _, first = np.unique(keys, return_index=True)
+    return np.sort(first)
+
+
+# --------------------------------------------------------------------------- PCD
+
+
+def _read_pcd(data: bytes, max_points: int | None):
+    """PCL's PCD: the header and the sizes checked here, the data decoded by pypcd4."""
+    import pypcd4  # imported here: only PCD input needs it
+    from pydantic import ValidationError
+
+    header_lines, body_offset = _pcd_header(data)
+    try:
+        metadata = pypcd4.MetaData.parse_header(header_lines)
+    except (ValidationError, ValueError, TypeError) as exc:
+        raise ParseError(f"invalid PCD header: {_first_line(exc)}", where="header") from exc
+    fields = list(metadata.fields)
+    lengths = {key: len(getattr(metadata, key)) for key in ("size", "type", "count")}
+    if any(length != len(fields) for length in lengths.values()):
+        raise ParseError(f"invalid PCD header: {len(fields)} FIELDS but "
+                         + ", ".join(f"{n} {key.upper()}" for key, n in lengths.items()), where="header")
+    missing = [c for c in "xyz" if c not in fields]
+    if missing:
+        raise ParseError(f"the PCD has no {'/'.join(missing)} field (fields: {' '.join(fields)})", where="header")
+    _check_count(metadata.points, max_points, where="header")
+    dtype = metadata.build_dtype()
+    needed = metadata.points * dtype.itemsize
+    body = data[body_offset:]
+    encoding = str(getattr(metadata.data, "value", metadata.data))
+    if encoding == "binary" and len(body) < needed:
+        raise ParseError(
+            f"truncated binary PCD: the header announces {metadata.points} points ({needed} bytes) but only "
+            f"{len(body)} bytes follow (room for {len(body) // dtype.itemsize} points)",
+            where=f"point {len(body) // dtype.itemsize}")
+    if encoding == "binary_compressed":
+        _check_pcd_compressed_sizes(body, needed, metadata.points)
+    try:
+        table = pypcd4.PointCloud.from_fileobj(io.BytesIO(data)).pc_data
+    except ValueError as exc:
+        if encoding == "ascii":
+            raise _locate_pcd_ascii_error(data, body_offset, dtype, exc) from exc
+        raise
+    if table.shape[0] != metadata.points:
+        raise ParseError(f"the PCD header announces {metadata.points} points but the data hold {table.shape[0]}",
+                         where="header")
+    table = _native(np.asarray(table))
+    points = _as_points(np.stack([table["x"], table["y"], table["z"]], axis=1))
+    return points, _scalar_fields(table), lambda i: f"point {i}"
+
+
+def _pcd_header(data: bytes) -> tuple[list[str], int]:
+    """The header lines (comments dropped) up to and including DATA, and the offset after them."""
+    lines, offset = [], 0
+    while offset < min(len(data), _MAX_PLY_HEADER_BYTES):
+        end = data.find(b"\n", offset)
+        end = len(data) if end < 0 else end + 1
+        try:
+            line = data[offset:end].decode("ascii").strip()
+        except UnicodeDecodeError as exc:
+            raise ParseError("the PCD header is not ASCII text", where=f"header line {len(lines) + 1}") from exc
+        offset = end
+        if not line or line.startswith("#"):
+            continue
+        lines.append(line)
+        if line.split()[0] == "DATA":
+            return lines, offset
+    raise ParseError("the PCD header has no DATA line (truncated or not a PCD header)", where="header")
+
+
+def _check_pcd_compressed_sizes(body: bytes, needed: int, points: int) -> None:
+    """binary_compressed: the sizes in front of the LZF block must fit, before decompressing."""
+    if len(body) < 8:
+        raise ParseError("truncated compressed PCD: no block sizes after the header", where="data")
+    compressed, uncompressed = (int(v) for v in np.frombuffer(body, dtype="<u4", count=2))
+    if uncompressed != needed:
+        raise ParseError(f"the compressed PCD block unpacks to {uncompressed} bytes, but {points} points of its "
+                         f"fields need {needed}", where="data")
+    if compressed > len(body) - 8:
+        raise ParseError(f"truncated compressed PCD: the block has {compressed} bytes, only {len(body) - 8} follow",
+                         where="data")
+
+
+def _locate_pcd_ascii_error(data: bytes, body_offset: int, dtype: np.dtype, exc: Exception) -> ParseError:
+    header_lines = data[:body_offset].count(b"\n")
+    values = sum(int(np.prod(dtype[name].shape, dtype=np.int64)) for name in dtype.names)
+    for number, line in enumerate(data[body_offset:].decode("ascii", errors="replace").splitlines(),
+                                  start=header_lines + 1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != values:
+            return ParseError(f"expected {values} values per point, found {len(fields)}", where=f"line {number}")
+        for field in fields:
+            if not _is_number(field):
+                return ParseError(f"cannot read {field!r} as a number", where=f"line {number}")
+    return ParseError(f"malformed PCD ASCII data: {exc}", where="data")
+
+
+def _scalar_fields(table: np.ndarray) -> np.ndarray:
+    """The fields of one value each (PCD's padding '_' fields and histograms left out)."""
+    names = [n for n in table.dtype.names if table.dtype[n].shape == () and re.fullmatch(r"[A-Za-z_]\w*", n)]
+    out = np.empty(table.shape[0], dtype=[(n, table.dtype[n]) for n in names])
+    for name in names:
+        out[name] = table[name]
+    return out
+
+
+def _first_line(exc: Exception) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+# --------------------------------------------------------------------------- LAS / LAZ
+
+# The public header's point data format byte; its two high bits mark LAZ-compressed points.
+_LAS_POINT_FORMAT_OFFSET = 104
+
+
+def _las_is_compressed(data: bytes) -> bool:
+    return len(data) > _LAS_POINT_FORMAT_OFFSET and bool(data[_LAS_POINT_FORMAT_OFFSET] & 0xC0)
+
+
+# Fixed sizes of the LAS specification (1.0 to 1.4): the smallest public header, a VLR's header
+# and an extended VLR's header, all in bytes.
+_LAS_MIN_HEADER_BYTES = 227
+_LAS_VLR_HEADER_BYTES = 54
+_LAS_EVLR_HEADER_BYTES = 60
+
+
+def _check_las_layout(data: bytes) -> None:
+    """The header's sizes and record counts must fit in the file before laspy loops over them.
+
+    laspy reads as many (extended) variable-length records as the header claims, each one an
+    object even when the stream is exhausted; a damaged count of 4 billion would take minutes and
+    all the memory, so the counts are bounded here by the bytes that could hold them.
+    """
+    if len(data) < _LAS_MIN_HEADER_BYTES:
+        raise ParseError(f"truncated LAS: {len(data)} bytes, less than the {_LAS_MIN_HEADER_BYTES}-byte header",
+                         where="header")
+    header_size, point_offset, vlr_count = (int(v) for v in (
+        np.frombuffer(data, "<u2", 1, 94)[0], np.frombuffer(data, "<u4", 1, 96)[0],
+        np.frombuffer(data, "<u4", 1, 100)[0]))
+    if not _LAS_MIN_HEADER_BYTES <= header_size <= min(point_offset, len(data)):
+        raise ParseError(f"invalid LAS header: header size {header_size}, point data at byte {point_offset}, "
+                         f"file of {len(data)} bytes", where="header")
+    room = point_offset - header_size
+    if vlr_count * _LAS_VLR_HEADER_BYTES > room:
+        raise ParseError(f"invalid LAS header: {vlr_count} variable-length records cannot fit in the {room} bytes "
+                         "before the point data", where="header")
+    minor = data[25]
+    if minor >= 4 and len(data) >= 255:
+        evlr_start = int(np.frombuffer(data, "<u8", 1, 243)[0])
+        evlr_count = int(np.frombuffer(data, "<u4", 1, 251)[0])
+        if evlr_count and evlr_count * _LAS_EVLR_HEADER_BYTES > max(0, len(data) - evlr_start):
+            raise ParseError(f"invalid LAS header: {evlr_count} extended variable-length records cannot fit after "
+                             f"byte {evlr_start} of a file of {len(data)} bytes", where="header")
+
+
+def _read_las(data: bytes, max_points: int | None):
+    """ASPRS LAS and LAZ by laspy: the header's count and the data size checked first.
+
+    LAZ is decompressed in a child process (:mod:`volseg._laz_child`), then read as LAS.
+    """
+    import laspy  # imported here: only LAS/LAZ input needs it
+
+    from ._laz_child import decompress_laz
+
+    header = _las_header(laspy, data)
+    count = int(header.point_count)
+    _check_count(count, max_points, where="header")
+    if header.are_points_compressed:
+        expected = int(header.offset_to_point_data) + count * int(header.point_format.size)
+        data = decompress_laz(data, expected_bytes=expected, timeout=_LAZ_TIMEOUT_S + count * _LAZ_S_PER_POINT)
+        header = _las_header(laspy, data)
+        if header.are_points_compressed or int(header.point_count) != count:
+            raise ParseError("the decompressed LAZ does not match its header", where="file")
+    needed = int(header.offset_to_point_data) + count * int(header.point_format.size)
+    if len(data) < needed:
+        record = int(header.point_format.size)
+        room = max(0, len(data) - int(header.offset_to_point_data)) // record
+        raise ParseError(f"truncated LAS: the header announces {count} points ({needed} bytes in all) "
+                         f"but the file has {len(data)} bytes (room for {room} points)", where=f"point {room}")
+    try:
+        with laspy.open(io.BytesIO(data)) as reader:
+            las = reader.read()
+    except laspy.errors.LaspyException as exc:
+        raise ParseError(f"could not read the input as LAS: {_first_line(exc)}", where="file") from exc
+    points = _as_points(np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1))
+    return points, _las_dimensions(las, points), lambda i: f"point {i}"
+
+
+# Time a LAZ child may take: a fixed allowance for starting Python, and lazrs's pace with room to spare.
+_LAZ_TIMEOUT_S = 60.0
+_LAZ_S_PER_POINT = 2e-5
+
+
+def _las_header(laspy, data: bytes):
+    """The public header and VLRs of a LAS/LAZ file, read by laspy once their sizes are known to fit."""
+    _check_las_layout(data)
+    try:
+        return laspy.LasHeader.read_from(io.BytesIO(data))
+    except laspy.errors.LaspyException as exc:
+        raise ParseError(f"invalid LAS header: {_first_line(exc)}", where="header") from exc
+
+
+def _las_dimensions(las, points: np.ndarray) -> np.ndarray:
+    """x, y, z as read (scaled), then every other dimension under a PLY-safe name."""
+    columns = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
+    for name in las.point_format.dimension_names:
+        if name in ("X", "Y", "Z"):
+            continue
+        values = np.asarray(las[name])
+        if values.ndim != 1:
+            continue  # an extra-bytes array dimension
+        safe = re.sub(r"\W", "_", name) or "dimension"
+        while safe in columns:
+            safe += "_"
+        columns[safe] = values.astype(np.uint8) if values.dtype == bool else values
+    table = np.empty(points.shape[0], dtype=[(name, values.dtype) for name, values in columns.items()])
+    for name, values in columns.items():
+        table[name] = values
+    return table
+
+
 _READERS = {
     "ply": _read_ply,
     "xyz": _read_text_columns,
@@ -743,4 +1086,9 @@ _READERS = {
     "csv": _read_text_columns,
     "off": _read_off,
     "npy": _read_npy,
+    "obj": _read_obj,
+    "stl": _read_stl,
+    "pcd": _read_pcd,
+    "las": _read_las,
+    "laz": _read_las,
 }

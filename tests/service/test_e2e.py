@@ -203,6 +203,74 @@ def test_labelled_ply_download(client, dumbbell, first_job):
     assert ascii_ply.content.startswith(b"ply\nformat ascii")
 
 
+def test_raw_uploads_are_read_by_their_content_type_or_their_content(client):
+    """Each format as a raw body without a filename: its Content-Type, or sniffing, picks the reader."""
+    import laspy
+    import trimesh
+
+    from volseg.shapes import dumbbell
+
+    pts = np.round(dumbbell(600, seed=12) * 64) / 64 + 0.0  # exact in float32 and in a LAS of scale 1/64; no -0.0
+    mesh = trimesh.Trimesh(vertices=pts, faces=np.arange(600).reshape(-1, 3), process=False)
+    header = laspy.LasHeader(point_format=0, version="1.2")
+    header.scales, header.offsets = np.full(3, 1 / 64), np.zeros(3)
+    scan = laspy.LasData(header)
+    scan.x, scan.y, scan.z = pts.T
+    las = io.BytesIO()
+    scan.write(las)
+    off = ("OFF\n600 0 0\n" + "\n".join(" ".join(repr(float(v)) for v in p) for p in pts)).encode()
+    bodies = [
+        ("application/x-ply", live.ply_bytes(pts), "ply"),
+        ("model/off", off, "off"),
+        ("model/obj", mesh.export(file_type="obj", digits=12).encode(), "obj"),
+        ("model/stl", mesh.export(file_type="stl"), "stl"),
+        ("application/vnd.las", las.getvalue(), "las"),
+        ("text/plain", mesh.export(file_type="obj", digits=12).encode(), "obj"),  # sniffed
+        ("application/octet-stream", mesh.export(file_type="stl_ascii").encode(), "stl"),  # sniffed
+    ]
+    # one cloud, so one id; the view describes the cloud as first uploaded (PLY), so the reader shows in the id:
+    # a wrong one would refuse the body or read other points
+    for media, body, _ in bodies:
+        r = client.post("/v1/clouds", content=body, headers={"Content-Type": media})
+        assert r.status_code == 201, (media, r.text)
+        assert r.json()["id"] == cloud_id(pts) and r.json()["format"] == "ply", media
+    r = client.post("/v1/clouds", content=b"v 0 0 0\nv 1 0 0\nv zero 1 0\n", headers={"Content-Type": "model/obj"})
+    assert r.status_code == 400 and r.json()["where"] == "line 3"
+
+
+def test_a_laz_scan_is_segmented_and_keeps_its_dimensions_in_the_labelled_ply(client):
+    """A LAZ from laspy (as a scanner's software writes it) through the whole service."""
+    import laspy
+
+    from volseg.shapes import dumbbell
+
+    pts = dumbbell(1500, seed=11) * 20 + [512_000.0, 4_300_000.0, 250.0]  # metres in a map projection
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales, header.offsets = np.full(3, 1e-3), np.floor(pts.min(axis=0))
+    scan = laspy.LasData(header)
+    scan.x, scan.y, scan.z = pts.T
+    scan.intensity = np.arange(len(pts)) % 4096
+    scan.classification = np.where(pts[:, 0] > 512_000.0, 6, 2)
+    buffer = io.BytesIO()
+    scan.write(buffer, do_compress=True)
+    r = client.post("/v1/clouds", files={"file": ("survey.laz", buffer.getvalue(), "application/vnd.laszip")})
+    assert r.status_code == 201, r.text
+    cloud = r.json()
+    stored = np.stack([np.asarray(scan.x), np.asarray(scan.y), np.asarray(scan.z)], axis=1)
+    assert cloud["format"] == "laz" and cloud["points"] == len(pts) and cloud["id"] == cloud_id(stored)
+    assert {"intensity", "classification", "gps_time", "red"} <= set(cloud["properties"])
+    r = client.post("/v1/jobs", json={"cloud_id": cloud["id"], "spec": live.SMALL_SPEC})
+    assert r.status_code == 202, r.text
+    job, _ = live.wait_job(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    ply = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/labels.ply").content))
+    v = ply["vertex"].data
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], axis=1), stored)
+    np.testing.assert_array_equal(v["intensity"], np.asarray(scan.intensity))
+    np.testing.assert_array_equal(v["classification"], np.asarray(scan.classification))
+    assert live.matched_agreement(v["label"], (pts[:, 0] > 512_000.0).astype(int)) > 0.95
+
+
 def test_eigenvalues(client, first_job):
     jid = first_job["job"]["id"]
     r = client.get(f"/v1/jobs/{jid}/eigenvalues")

@@ -94,6 +94,39 @@ def npy_header_only(shape, descr="<f8") -> bytes:
     return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header
 
 
+def pcd(points, count=None, fields="x y z", encoding="binary") -> bytes:
+    """A PCD of float32 fields; ``count`` overrides POINTS/WIDTH (the data stay as they are)."""
+    pts = np.ascontiguousarray(np.atleast_2d(points), dtype="<f4")
+    n = len(pts) if count is None else count
+    k = len(fields.split())
+    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
+            f"COUNT {' '.join(['1'] * k)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {encoding}\n")
+    body = pts[:, :k].tobytes() if encoding == "binary" else xyz(pts[:, :k]) + b"\n"
+    return head.encode() + body
+
+
+def las(points, *, compressed=False) -> bytes:
+    import laspy
+
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = np.array([1e-4, 1e-4, 1e-4])
+    header.offsets = np.zeros(3)
+    data = laspy.LasData(header)
+    data.x, data.y, data.z = np.atleast_2d(points).T
+    buf = io.BytesIO()
+    data.write(buf, do_compress=compressed)
+    return buf.getvalue()
+
+
+def stl_binary(points, triangles=None) -> bytes:
+    """Binary STL of consecutive point triples; ``triangles`` overrides the count in the header."""
+    corners = np.ascontiguousarray(np.atleast_2d(points)[: len(points) // 3 * 3], dtype="<f4").reshape(-1, 9)
+    records = np.zeros(len(corners), dtype=[("n", "<f4", 3), ("c", "<f4", 9), ("a", "<u2")])
+    records["c"] = corners
+    count = len(records) if triangles is None else triangles
+    return b"binary STL".ljust(80, b" ") + struct.pack("<I", count) + records.tobytes()
+
+
 def raw(data: bytes, ctype="application/octet-stream", **params) -> dict:
     return {"content": data, "headers": {"Content-Type": ctype}, "params": params}
 
@@ -210,7 +243,7 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
        "unsupported_media_type", r"image/png")
     up("Content-Type application/json for a cloud", g, raw(b'{"points": []}', "application/json"), 415,
        "unsupported_media_type", r"application/json")
-    up("?format=las", g, raw(dumbbell, format="las"), 415, "unsupported_format", r"unsupported format 'las'")
+    up("?format=e57", g, raw(dumbbell, format="e57"), 415, "unsupported_format", r"unsupported format 'e57'")
     up("filename scan.e57", g, upload("scan.e57", dumbbell), 415, "unsupported_format", r"E57")
     bomb = gzip.compress(b"0 0 0\n" * (64 * 1024 * 1024 // 6), 9)  # 64 MiB of text in ~0.1 MiB
     up("gzip body with Content-Encoding: gzip (decompression bomb)", g,
@@ -248,6 +281,41 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     up("chunked body over the limit", g, {"content": chunks(), "headers": {"Content-Type": "text/plain"},
                                           "params": {"format": "xyz"}}, 413, "too_large",
        r"larger than the limit of 2097152")
+
+    # ------------------------------------------------------------------ mesh and scanner formats
+    g = "OBJ, STL, PCD, LAS/LAZ"
+    up("PCD announcing 10^12 points", g, upload("h.pcd", pcd(good[:3], count=10**12)), 413, "limit_exceeded",
+       r"announces 1000000000000 points")
+    up("PCD binary, truncated", g, upload("t.pcd", pcd(good)[:-100]), 400, "parse_error",
+       r"truncated binary PCD.*announces 300 points.*room for 291 points")
+    up("PCD without a z field", g, upload("f.pcd", pcd(good, fields="x y")), 400, "parse_error", r"no z field")
+    up("PCD ascii with a word in it", g, upload("w.pcd", pcd(good, encoding="ascii").replace(b"\n0", b"\nzero", 1)),
+       400, "parse_error", r"cannot read 'zero\S*' as a number")
+    las_good = las(good)
+    up("LAS announcing 4·10^9 points", g, upload("h.las", las_good[:107] + struct.pack("<I", 4_000_000_000)
+                                                  + las_good[111:]), 413, "limit_exceeded",
+       r"announces 4000000000 points")
+    up("LAS truncated", g, upload("t.las", las_good[:-200]), 400, "parse_error",
+       r"truncated LAS.*announces 300 points.*room for 294 points")
+    up("LAS announcing 2^30 variable-length records", g, upload("v.las", las_good[:100] + struct.pack("<I", 2**30)
+                                                                + las_good[104:]), 400, "parse_error",
+       r"1073741824 variable-length records cannot fit")
+    laz_good = las(good, compressed=True)
+    record = laz_good.index(b"laszip encoded") - 2 + 54
+    up("LAZ with a damaged chunk size (the decoder panics)", g,
+       upload("c.laz", laz_good[:record + 12] + struct.pack("<I", 1) + laz_good[record + 16:]), 400,
+       "parse_error", r"could not decompress the LAZ")
+    up("LAZ cut in half", g, upload("h.laz", laz_good[: len(laz_good) // 2]), 400, "parse_error",
+       r"could not decompress the LAZ")
+    up("binary STL, header announcing more triangles", g, upload("p.stl", stl_binary(good, triangles=101)), 400,
+       "parse_error", r"announces 101 triangles \(5134 bytes\) but the file has 5084 bytes")
+    up("ASCII STL, a facet with two vertices", g,
+       upload("p.stl", b"solid p\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nendloop\n"
+                       b"endfacet\nendsolid p\n"), 400, "parse_error", r"2 vertex lines, not three per facet")
+    up("OBJ with a word for a coordinate", g, upload("w.obj", b"o w\nv 0 0 0\nv 1 one 1\nv 0 1 0\nv 1 0 1\n"),
+       400, "parse_error", r"vertex 1: cannot read 'one' as a number")
+    up("OBJ with faces but no vertices", g, upload("e.obj", b"o e\nf 1 2 3\n"), 422, "degenerate_input",
+       r"OBJ input contains no points")
 
     # ------------------------------------------------------------------ specs
     g = "specs"

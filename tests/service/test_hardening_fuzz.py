@@ -149,10 +149,48 @@ def _npy(pts, structured: bool) -> bytes:
     return buf.getvalue()
 
 
+def _obj(pts) -> bytes:
+    return ("o fuzz\n" + "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in pts.tolist()) + "f 1 2 3\n").encode()
+
+
+def _stl(pts, ascii: bool) -> bytes:
+    corners = pts[: len(pts) // 3 * 3].reshape(-1, 3, 3)
+    if ascii:
+        facets = "".join("facet normal 0 0 0\nouter loop\n" + "".join(f"vertex {x!r} {y!r} {z!r}\n" for x, y, z in c)
+                         + "endloop\nendfacet\n" for c in corners.tolist())
+        return f"solid fuzz\n{facets}endsolid fuzz\n".encode()
+    records = np.zeros(len(corners), dtype=[("n", "<f4", 3), ("c", "<f4", (3, 3)), ("a", "<u2")])
+    records["c"] = corners
+    return b"fuzz".ljust(80, b" ") + len(records).to_bytes(4, "little") + records.tobytes()
+
+
+def _pcd(pts, encoding: str) -> bytes:
+    import pypcd4
+
+    cloud = pypcd4.PointCloud.from_xyz_points(np.asarray(pts, dtype=np.float32))
+    buf = io.BytesIO()
+    cloud.save(buf, encoding=pypcd4.Encoding(encoding))
+    return buf.getvalue()
+
+
+def _las(pts, compressed: bool) -> bytes:
+    import laspy
+
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.offsets = np.floor(pts.min(axis=0)) if len(pts) else np.zeros(3)
+    header.scales = np.full(3, 1e-3)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts.T
+    buf = io.BytesIO()
+    las.write(buf, do_compress=compressed)
+    return buf.getvalue()
+
+
 @st.composite
 def valid_files(draw):
     pts = draw(clouds())
-    kind = draw(st.sampled_from(["ply-ascii", "ply-le", "ply-be", "xyz", "csv", "off", "npy", "npy-structured"]))
+    kind = draw(st.sampled_from(["ply-ascii", "ply-le", "ply-be", "xyz", "csv", "off", "npy", "npy-structured",
+                                 "obj", "stl", "stl-ascii", "pcd-ascii", "pcd-binary", "las", "laz"]))
     if kind.startswith("ply"):
         fmt = {"ply-ascii": "ascii", "ply-le": "binary_little_endian", "ply-be": "binary_big_endian"}[kind]
         data, suffix = _ply(pts, fmt, draw(st.booleans()), draw(st.booleans())), ".ply"
@@ -164,6 +202,14 @@ def valid_files(draw):
     elif kind == "off":
         data = (f"OFF\n{len(pts)} 0 0\n" + "\n".join(" ".join(repr(float(v)) for v in p) for p in pts)).encode()
         suffix = ".off"
+    elif kind == "obj":
+        data, suffix = _obj(pts), ".obj"
+    elif kind.startswith("stl"):
+        data, suffix = _stl(pts, kind == "stl-ascii"), ".stl"
+    elif kind.startswith("pcd"):
+        data, suffix = _pcd(pts, kind[4:]), ".pcd"
+    elif kind in ("las", "laz"):
+        data, suffix = _las(pts, kind == "laz"), f".{kind}"
     else:
         data, suffix = _npy(pts, kind == "npy-structured"), ".npy"
     return data, suffix
@@ -282,10 +328,12 @@ def test_generated_ply_headers(ingest, data, hint):
 @FUZZ
 @given(data=st.one_of(st.binary(max_size=2000),
                       st.tuples(st.sampled_from([b"ply\n", b"OFF\n", b"\x93NUMPY", b"\x93NUMPY\x01\x00", b"x,y,z\n",
-                                                 b"\xef\xbb\xbf", b"\x1f\x8b\x08"]), st.binary(max_size=600))
+                                                 b"\xef\xbb\xbf", b"\x1f\x8b\x08", b"LASF", b"solid ", b"v 0 0 0\n",
+                                                 b"VERSION .7\nFIELDS x y z\n"]), st.binary(max_size=600))
                       .map(lambda t: t[0] + t[1])),
        hint=st.sampled_from(["suffix", "format", "sniff"]), suffix=st.sampled_from([".ply", ".xyz", ".off", ".npy",
-                                                                                   ".csv", ".txt"]))
+                                                                                   ".csv", ".txt", ".obj", ".stl",
+                                                                                   ".pcd", ".las", ".laz"]))
 def test_random_bytes(ingest, data, hint, suffix):
     ingest(*_hinted(data, suffix, hint))
 

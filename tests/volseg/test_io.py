@@ -503,10 +503,10 @@ def test_npy_errors():
 
 
 def test_unsupported_formats_and_unreadable_paths(tmp_path):
-    with pytest.raises(UnsupportedFormat, match="unsupported format 'obj'"):
-        read_cloud(b"v 0 0 0\n", "obj")
-    with pytest.raises(UnsupportedFormat, match="PCD"):
-        read_cloud(b"whatever", filename="scan.pcd")
+    with pytest.raises(UnsupportedFormat, match="unsupported format 'e57'; supported: .*pcd, las, laz"):
+        read_cloud(b"v 0 0 0\n", "e57")
+    with pytest.raises(UnsupportedFormat, match=r"PTS \(\.pts\) is not supported"):
+        read_cloud(b"3\n0 0 0 1 2 3 4\n", filename="scan.pts")
     with pytest.raises(UnsupportedFormat, match="compressed"):
         read_cloud(tmp_path / "x.ply.gz")
     # a MEDIT volume mesh (libigl's octopus-low.mesh) used to fail as text columns: "found 2 (line 2)"
@@ -531,7 +531,12 @@ def test_damaged_files_raise_only_volseg_errors(cut, flips, fmt):
         "xyz": "\n".join(_text_rows(points)).encode(),
         "npy": _npy_bytes(points),
     }
-    data = bytearray(originals[fmt][: max(1, len(originals[fmt]) - cut)])
+    _read_damaged(originals[fmt], cut, flips)
+
+
+def _read_damaged(original: bytes, cut: int, flips: list[tuple[int, int]]) -> None:
+    """Cut ``cut`` bytes off the end, set some bytes: it reads as points or fails with a VolsegError."""
+    data = bytearray(original[: max(1, len(original) - cut)])
     for position, value in flips:
         data[position % len(data)] = value
     try:
@@ -539,7 +544,7 @@ def test_damaged_files_raise_only_volseg_errors(cut, flips, fmt):
     except VolsegError as exc:
         assert exc.message
     else:
-        assert cloud.points.ndim == 2 and cloud.points.shape[1] == 3
+        assert cloud.points.ndim == 2 and cloud.points.shape[1] == 3 and np.isfinite(cloud.points).all()
 
 
 # --------------------------------------------------------------------------- validate
@@ -690,3 +695,315 @@ def _open3d():
     except ImportError as exc:  # e.g. libusb missing on a minimal machine
         pytest.skip(f"open3d not importable: {exc}")
     return open3d
+
+
+# --------------------------------------------------------------------------- OBJ, STL, PCD, LAS/LAZ
+# Each format is written by a library that reads and writes it for a living (trimesh, Open3D,
+# pypcd4, laspy), never by our own code, so a reader that misplaces a byte is caught.
+
+
+def _mesh_of(points: np.ndarray):
+    """A trimesh mesh on these vertices (each face a triangle of three consecutive points)."""
+    import trimesh
+
+    faces = np.array([[i, i + 1, i + 2] for i in range(0, points.shape[0] - 2, 3)])
+    return trimesh.Trimesh(vertices=points, faces=faces, process=False)
+
+
+def _export(mesh, file_type: str, **options) -> bytes:
+    """trimesh's export as bytes (its text formats come back as str)."""
+    exported = mesh.export(file_type=file_type, **options)
+    return exported if isinstance(exported, bytes) else exported.encode()
+
+
+def _pcd_bytes(points: np.ndarray, encoding: str, intensity: np.ndarray | None = None) -> bytes:
+    import pypcd4
+
+    columns = [points[:, 0], points[:, 1], points[:, 2]]
+    fields, types = ["x", "y", "z"], [np.float32, np.float32, np.float32]
+    if intensity is not None:
+        columns.append(intensity)
+        fields.append("intensity"), types.append(np.uint16)
+    cloud = pypcd4.PointCloud.from_points(columns, tuple(fields), tuple(types))
+    buffer = io.BytesIO()
+    cloud.save(buffer, encoding=pypcd4.Encoding(encoding))
+    # pypcd4 falls back to binary where LZF cannot shrink the data: give it compressible points
+    assert f"DATA {encoding}\n".encode() in buffer.getvalue(), "pypcd4 did not write the encoding asked for"
+    return buffer.getvalue()
+
+
+def _grid_cloud(n: int) -> np.ndarray:
+    """Points on a 1/16 grid: exact in float32, and LZF finds repeats in their bytes."""
+    return np.round(RNG.normal(size=(n, 3)) * 16) / 16
+
+
+def _las_bytes(points: np.ndarray, *, compressed: bool, count: int | None = None) -> tuple[bytes, "object"]:
+    import laspy
+
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = np.array([1e-3, 1e-3, 1e-3])
+    header.offsets = np.floor(points.min(axis=0))
+    header.add_extra_dim(laspy.ExtraBytesParams(name="Return Gain", type=np.float32))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.intensity = RNG.integers(0, 65535, points.shape[0])
+    las.classification = RNG.integers(0, 19, points.shape[0])
+    las["Return Gain"] = RNG.random(points.shape[0]).astype(np.float32)
+    buffer = io.BytesIO()
+    las.write(buffer, do_compress=compressed)
+    data = buffer.getvalue()
+    if count is not None:  # the legacy and the 1.4 count fields both say `count`
+        data = data[:107] + int(count).to_bytes(4, "little") + data[111:]
+    return data, las
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+def test_pcd_from_pypcd4_keeps_points_and_fields(encoding):
+    points = _grid_cloud(50).astype(np.float32)
+    intensity = RNG.integers(0, 65535, 50).astype(np.uint16)
+    data = _pcd_bytes(points, encoding, intensity)
+    for cloud in (read_cloud(data, filename="scan.pcd"), read_cloud(data)):  # by suffix and by sniffing
+        assert cloud.format == "pcd"
+        np.testing.assert_array_equal(cloud.points, points.astype(np.float64))
+        assert cloud.properties.dtype.names == ("x", "y", "z", "intensity")
+        np.testing.assert_array_equal(cloud.properties["intensity"], intensity)
+        assert cloud_id(cloud.points) == cloud_id(read_cloud(_npy_bytes(points)).points)
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_open3d_pcd_is_read(compressed, tmp_path):
+    o3d = _open3d()
+    points = _cloud(64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.colors = o3d.utility.Vector3dVector(RNG.random((64, 3)))
+    path = tmp_path / "scan.pcd"
+    assert o3d.io.write_point_cloud(str(path), cloud, write_ascii=False, compressed=compressed)
+    read = read_cloud(path)
+    np.testing.assert_array_equal(read.points, points)  # Open3D writes x y z as float64 here
+    assert "rgb" in read.properties.dtype.names
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_las_and_laz_from_laspy_keep_scaled_points_and_dimensions(compressed):
+    points = np.round(RNG.uniform(-50, 50, size=(200, 3)), 3) + 1000.0
+    data, las = _las_bytes(points, compressed=compressed)
+    expected_format = "laz" if compressed else "las"
+    for cloud in (read_cloud(data, filename=f"scan.{expected_format}"), read_cloud(data)):
+        assert cloud.format == expected_format
+        expected = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+        np.testing.assert_array_equal(cloud.points, expected)
+        np.testing.assert_allclose(cloud.points, points, atol=5e-4)  # the file's 1 mm scale
+        props = cloud.properties
+        np.testing.assert_array_equal(props["intensity"], np.asarray(las.intensity))
+        np.testing.assert_array_equal(props["classification"], np.asarray(las.classification))
+        np.testing.assert_array_equal(props["Return_Gain"], np.asarray(las["Return Gain"]))
+        assert props["synthetic"].dtype == np.uint8  # booleans become bytes PLY can hold
+
+
+@pytest.mark.parametrize("kind", ["binary", "ascii"])
+def test_stl_from_trimesh_gives_the_distinct_vertices_in_first_appearance_order(kind):
+    points = _cloud(30).astype(np.float32).astype(np.float64)
+    mesh = _mesh_of(points)
+    # every vertex in two triangles, so each corner appears twice in the file
+    mesh = type(mesh)(vertices=points, faces=np.r_[mesh.faces, mesh.faces[:, ::-1]], process=False)
+    data = _export(mesh, "stl" if kind == "binary" else "stl_ascii")
+    for cloud in (read_cloud(data, filename="part.stl"), read_cloud(data)):
+        assert cloud.format == "stl"
+        np.testing.assert_array_equal(cloud.points, points)
+        assert cloud.properties is None
+
+
+def test_binary_stl_whose_header_says_solid_is_read_as_binary():
+    points = _cloud(9)
+    data = bytearray(_export(_mesh_of(points), "stl"))
+    data[:80] = b"solid exported by a CAD package".ljust(80, b" ")
+    cloud = read_cloud(bytes(data))
+    assert cloud.format == "stl"
+    np.testing.assert_array_equal(cloud.points, points.astype(np.float32))
+
+
+def test_open3d_stl_and_obj_are_read(tmp_path):
+    o3d = _open3d()
+    points = _cloud(12)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(points),
+                                     o3d.utility.Vector3iVector(np.arange(12).reshape(4, 3)))
+    mesh.compute_vertex_normals()
+    for suffix in ("stl", "obj"):
+        path = tmp_path / f"part.{suffix}"
+        assert o3d.io.write_triangle_mesh(str(path), mesh)
+        expected = points.astype(np.float32) if suffix == "stl" else points
+        np.testing.assert_allclose(read_cloud(path).points, expected, atol=1e-5 if suffix == "obj" else 0)  # Open3D's OBJ has 6 decimals
+
+
+def test_obj_from_trimesh_gives_v_lines_in_order_and_skips_the_rest():
+    points = _cloud(15)
+    data = _export(_mesh_of(points), "obj", digits=17, include_normals=True)
+    assert b"\nvn " in data and b"\nf " in data
+    for cloud in (read_cloud(data, filename="part.obj"), read_cloud(data)):
+        assert cloud.format == "obj"
+        np.testing.assert_array_equal(cloud.points, points)
+    # OBJ extras: a weight or colours after x y z, groups, materials, comments, CRLF
+    text = "# made by hand\r\nmtllib a.mtl\r\no thing\r\nv 1 2 3 1.0\r\nv 4 5 6 0.5 0.5 0.5\r\nvt 0 1\r\nv 7 8 9.5\r\nf 1 2 3\r\n"
+    np.testing.assert_array_equal(read_cloud(text.encode()).points, [[1, 2, 3], [4, 5, 6], [7, 8, 9.5]])
+
+
+def test_mesh_and_scanner_formats_give_the_same_cloud_id():
+    points = _cloud(24).astype(np.float32).astype(np.float64)
+    reference = cloud_id(read_cloud(_npy_bytes(points)).points)
+    sources = {
+        "obj": _export(_mesh_of(points), "obj", digits=17),
+        "stl": _export(_mesh_of(points), "stl"),
+        "pcd": _pcd_bytes(points.astype(np.float32), "binary"),
+    }
+    for fmt, data in sources.items():
+        assert cloud_id(read_cloud(data, fmt).points) == reference, fmt
+
+
+def test_new_formats_respect_max_points_from_their_headers():
+    points = _cloud(30)
+    sources = {
+        "pcd": _pcd_bytes(points.astype(np.float32), "binary"),
+        "las": _las_bytes(points * 10, compressed=False)[0],
+        "laz": _las_bytes(points * 10, compressed=True)[0],
+        "stl": _export(_mesh_of(points), "stl"),
+        "obj": _export(_mesh_of(points), "obj"),
+    }
+    for fmt, data in sources.items():
+        with pytest.raises(LimitExceeded, match="30 points"):
+            read_cloud(data, fmt, max_points=29)
+        assert read_cloud(data, fmt, max_points=30).n_points == 30
+
+
+def test_absurd_pcd_and_las_counts_are_refused_from_the_header_without_allocating():
+    points = _cloud(10)
+    pcd = _pcd_bytes(points.astype(np.float32), "binary").replace(b"POINTS 10", b"POINTS 1000000000000")
+    pcd = pcd.replace(b"WIDTH 10", b"WIDTH 1000000000000")
+    las, _ = _las_bytes(points * 10, compressed=False, count=4_000_000_000)
+    for data in (pcd, las):
+        tracemalloc.start()
+        started = time.perf_counter()
+        with pytest.raises(LimitExceeded, match="points") as caught:
+            read_cloud(data, max_points=5_000_000)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert caught.value.where == "header"
+        assert time.perf_counter() - started < 5 and peak < 50e6
+
+
+def test_pcd_errors_say_what_is_wrong_and_where():
+    points = _grid_cloud(20).astype(np.float32)
+    binary = _pcd_bytes(points, "binary")
+    with pytest.raises(ParseError, match=r"truncated binary PCD: .* 20 points \(240 bytes\) .*\(room for 16 points\)") as e:
+        read_cloud(binary[:-40])
+    assert e.value.where == "point 16"
+    compressed = _pcd_bytes(points, "binary_compressed")
+    body = compressed.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n")
+    with pytest.raises(ParseError, match="truncated compressed PCD"):
+        read_cloud(compressed[:-10])
+    wrong_size = compressed[:body + 4] + (999).to_bytes(4, "little") + compressed[body + 8:]
+    with pytest.raises(ParseError, match="unpacks to 999 bytes, but 20 points of its fields need 240"):
+        read_cloud(wrong_size)
+    no_z = ("VERSION .7\nFIELDS x y intensity\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
+            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 3\n")
+    with pytest.raises(ParseError, match="no z field") as e:
+        read_cloud(no_z.encode())
+    assert e.value.where == "header"
+    ascii_pcd = _pcd_bytes(points, "ascii").decode()
+    lines = ascii_pcd.splitlines()
+    lines[14] = "0.5 zero 0.25"
+    with pytest.raises(ParseError, match="cannot read 'zero' as a number") as e:
+        read_cloud("\n".join(lines).encode())
+    assert e.value.where == "line 15"
+    with pytest.raises(ParseError, match="announces 20 points but the data hold 19"):
+        read_cloud("\n".join(_pcd_bytes(points, "ascii").decode().splitlines()[:-1]).encode())
+    with pytest.raises(ParseError, match="no DATA line"):
+        read_cloud(b"VERSION .7\nFIELDS x y z\n")
+    with pytest.raises(ParseError, match="invalid PCD header"):
+        read_cloud(ascii_pcd.replace("SIZE 4 4 4", "SIZE 4 4").encode())
+
+
+def test_las_errors_say_what_is_wrong():
+    points = _cloud(40) * 10
+    las, _ = _las_bytes(points, compressed=False)
+    with pytest.raises(ParseError, match=r"truncated LAS: the header announces 40 points .*\(room for 30 points\)") as e:
+        read_cloud(las[:-10 * 38 + 5])  # 38 bytes a point (format 3's 34 and 4 extra bytes)
+    assert e.value.where == "point 30"
+    laz, _ = _las_bytes(points, compressed=True)
+    with pytest.raises(ParseError):
+        read_cloud(laz[: len(laz) // 2])
+    with pytest.raises(ParseError, match="LAS"):
+        read_cloud(b"LASF" + bytes(50))
+    # a damaged count of variable-length records had laspy loop 2**30 times (minutes, all the memory)
+    damaged = las[:100] + (2**30).to_bytes(4, "little") + las[104:]
+    with pytest.raises(ParseError, match="1073741824 variable-length records cannot fit"):
+        read_cloud(damaged)
+
+
+@pytest.mark.parametrize("chunk_size", [1, 3_103_834_960])
+def test_damaged_laz_chunk_size_cannot_take_the_process_down(chunk_size):
+    """lazrs aborts the process when a huge chunk allocation fails, and panics on chunk size 1.
+
+    Both happened in this process before LAZ was decoded in a child; now the first reads (the
+    child had the memory) or fails, and the second fails with the decoder's reason.
+    """
+    points = _cloud(30) * 10
+    laz, las = _las_bytes(points, compressed=True)
+    record = laz.index(b"laszip encoded") - 2 + 54  # the VLR's header is 54 bytes, user id at 2
+    damaged = laz[:record + 12] + chunk_size.to_bytes(4, "little") + laz[record + 16:]
+    try:
+        cloud = read_cloud(damaged)
+    except ParseError as exc:
+        assert exc.message.startswith("could not decompress the LAZ: ") and len(exc.message) > 32
+    else:
+        np.testing.assert_array_equal(cloud.points[:, 0], np.asarray(las.x))
+
+
+def test_stl_errors_say_what_is_wrong_and_where():
+    points = _cloud(9)
+    binary = _export(_mesh_of(points), "stl")
+    with pytest.raises(ParseError, match=r"announces 3 triangles \(234 bytes\) but the file has 224 bytes") as e:
+        read_cloud(binary[:-10], "stl")
+    assert e.value.where == "header"
+    ascii_stl = _export(_mesh_of(points), "stl_ascii").decode().splitlines()
+    vertex_lines = [k for k, line in enumerate(ascii_stl) if line.strip().startswith("vertex")]
+    broken = list(ascii_stl)
+    broken[vertex_lines[4]] = "      vertex 1.0 two 3.0"
+    with pytest.raises(ParseError, match="expected 'vertex x y z'") as e:
+        read_cloud("\n".join(broken).encode())
+    assert e.value.where == f"line {vertex_lines[4] + 1}"
+    dropped = [line for k, line in enumerate(ascii_stl) if k != vertex_lines[-1]]
+    with pytest.raises(ParseError, match="8 vertex lines, not three per facet"):
+        read_cloud("\n".join(dropped).encode())
+    with pytest.raises(DegenerateInput, match="no points"):
+        read_cloud(b"solid empty\nendsolid empty\n")
+
+
+def test_obj_errors_name_the_line():
+    with pytest.raises(ParseError, match="cannot read 'y' as a number") as e:
+        read_cloud(b"# a cube\nv 0 0 0\nv 1 y 0\nf 1 2 1\n")
+    assert e.value.where == "line 3"
+    with pytest.raises(ParseError, match=r"expected 'v x y z', found 2 values") as e:
+        read_cloud(b"v 0 0 0\nv 1 1\n", "obj")
+    assert e.value.where == "line 2"
+    with pytest.raises(DegenerateInput, match="OBJ input contains no points"):
+        read_cloud(b"o empty\ng nothing\n")
+    with pytest.raises(InputError, match="non-finite") as e:
+        read_cloud(b"v 0 0 0\n# nothing\nv nan 0 0\nv 1 1 1\nv 0 1 0\n")
+    assert e.value.where == "line 3"
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cut=st.integers(min_value=0, max_value=4000), flips=st.lists(st.tuples(st.integers(0, 4000),
+                                                                              st.integers(0, 255)), max_size=4),
+       fmt=st.sampled_from(["pcd_ascii", "pcd_binary", "pcd_compressed", "las", "laz", "stl", "stl_ascii", "obj"]))
+def test_damaged_mesh_and_scanner_files_raise_only_volseg_errors(cut, flips, fmt):
+    _read_damaged(_damage_original(fmt, _cloud(30)), cut, flips)
+
+
+def _damage_original(fmt: str, points: np.ndarray) -> bytes:
+    if fmt.startswith("pcd_"):
+        return _pcd_bytes(np.round(points * 16).astype(np.float32) / 16, fmt[4:].replace("compressed", "binary_compressed"),
+                          np.arange(points.shape[0], dtype=np.uint16))
+    if fmt in ("las", "laz"):
+        return _las_bytes(points * 10, compressed=fmt == "laz")[0]
+    return _export(_mesh_of(points), fmt)

@@ -1,0 +1,139 @@
+"""How fast is each input format read?  ``read_cloud`` on one cloud written in every format.
+
+    python benchmarks/bench_readers.py [--points 1000000] [--repeat 3] [--formats NAME ...] [--json out.json]
+
+The cloud (N points, an ``intensity`` field where the format has one) is written by the
+libraries that own the formats — plyfile, numpy, trimesh (OBJ, STL: N/3 triangles, so every
+vertex once), pypcd4, laspy — and read back with :func:`volseg.io.read_cloud` as the upload
+path does; the table gives the file size and the fastest of ``--repeat`` reads.  LAZ includes
+starting its decoder's child process (see ``volseg/_laz_child.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import logging
+import time
+
+import numpy as np
+
+from volseg.io import read_cloud
+
+log = logging.getLogger("bench_readers")
+
+
+def _ply(points, intensity) -> bytes:
+    import plyfile
+
+    table = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<u2")])
+    table["x"], table["y"], table["z"] = points.T
+    table["intensity"] = intensity
+    out = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(table, "vertex")]).write(out)
+    return out.getvalue()
+
+
+def _npy(points, intensity) -> bytes:
+    out = io.BytesIO()
+    np.save(out, points.astype(np.float32))
+    return out.getvalue()
+
+
+def _xyz(points, intensity) -> bytes:
+    out = io.BytesIO()
+    np.savetxt(out, np.c_[points, intensity], fmt="%.7g")
+    return out.getvalue()
+
+
+def _mesh(points):
+    import trimesh
+
+    n = len(points) // 3 * 3
+    return trimesh.Trimesh(vertices=points[:n], faces=np.arange(n).reshape(-1, 3), process=False)
+
+
+def _obj(points, intensity) -> bytes:
+    return _mesh(points).export(file_type="obj", digits=8).encode()
+
+
+def _stl(points, intensity) -> bytes:
+    return _mesh(points).export(file_type="stl")
+
+
+def _pcd(encoding):
+    def write(points, intensity) -> bytes:
+        import pypcd4
+
+        cloud = pypcd4.PointCloud.from_points([points[:, 0], points[:, 1], points[:, 2], intensity],
+                                              ("x", "y", "z", "intensity"),
+                                              (np.float32, np.float32, np.float32, np.uint16))
+        out = io.BytesIO()
+        cloud.save(out, encoding=pypcd4.Encoding(encoding))
+        return out.getvalue()
+    return write
+
+
+def _las(compressed: bool):
+    def write(points, intensity) -> bytes:
+        import laspy
+
+        header = laspy.LasHeader(point_format=3, version="1.2")
+        header.scales, header.offsets = np.full(3, 1e-4), np.floor(points.min(axis=0))
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = points.T
+        las.intensity = intensity
+        out = io.BytesIO()
+        las.write(out, do_compress=compressed)
+        return out.getvalue()
+    return write
+
+
+WRITERS = {
+    "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
+    "stl (binary)": (_stl, "stl"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
+    "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
+    "laz": (_las(True), "laz"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--points", type=int, default=1_000_000)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--formats", nargs="+", choices=sorted(WRITERS), default=list(WRITERS))
+    parser.add_argument("--json", help="write the rows here")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+    rng = np.random.default_rng(0)
+    # a sphere shell of radius 10 m, quantised to 0.1 mm so that LAS holds it exactly
+    points = rng.normal(size=(args.points, 3))
+    points = np.round(10 * points / np.linalg.norm(points, axis=1, keepdims=True), 4)
+    intensity = rng.integers(0, 65535, args.points).astype(np.uint16)
+    rows = []
+    for name in args.formats:
+        writer, fmt = WRITERS[name]
+        data = writer(points, intensity)
+        times = []
+        for _ in range(args.repeat):
+            started = time.perf_counter()
+            cloud = read_cloud(data, fmt)
+            times.append(time.perf_counter() - started)
+        best = min(times)
+        rows.append({"format": name, "points": cloud.n_points, "megabytes": len(data) / 1e6, "seconds": best,
+                     "million_points_per_second": cloud.n_points / best / 1e6})
+    log.info("| format | points | file MB | read s (best of %d) | M points/s |", args.repeat)
+    log.info("| --- | ---: | ---: | ---: | ---: |")
+    for row in rows:
+        log.info("| %s | %s | %.1f | %.3f | %.1f |", row["format"], f"{row['points']:,}", row["megabytes"],
+                 row["seconds"], row["million_points_per_second"])
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump(rows, out, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
