@@ -4,9 +4,9 @@
 
 The cloud (N points, an ``intensity`` field where the format has one) is written by the
 libraries that own the formats — plyfile, numpy, trimesh (OBJ, STL: N/3 triangles, so every
-vertex once), pypcd4, laspy — and read back with :func:`volseg.io.read_cloud` as the upload
+vertex once), pypcd4, laspy, pye57 — and read back with :func:`volseg.io.read_cloud` as the upload
 path does; the table gives the file size and the fastest of ``--repeat`` reads.  LAZ includes
-starting its decoder's child process (see ``volseg/_laz_child.py``).
+starting its decoder's child process, and so does E57 (see ``volseg/_decoder_child.py``).
 """
 
 from __future__ import annotations
@@ -90,11 +90,25 @@ def _las(compressed: bool):
     return write
 
 
+def _e57(points, intensity) -> bytes:
+    import tempfile
+    from pathlib import Path
+
+    import pye57
+
+    with tempfile.TemporaryDirectory() as folder:
+        writer = pye57.E57(f"{folder}/scan.e57", mode="w")
+        writer.write_scan_raw({"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2],
+                               "intensity": intensity.astype(np.float32)})
+        writer.close()
+        return Path(f"{folder}/scan.e57").read_bytes()
+
+
 WRITERS = {
     "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
     "stl (binary)": (_stl, "stl"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
     "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
-    "laz": (_las(True), "laz"),
+    "laz": (_las(True), "laz"), "e57": (_e57, "e57"),
 }
 
 

@@ -1,4 +1,4 @@
-"""Reading point clouds: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD and LAS/LAZ into one :class:`PointCloud`.
+"""Reading point clouds: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD, LAS/LAZ and E57 into one :class:`PointCloud`.
 
 Every reader follows the same rules:
 
@@ -18,7 +18,10 @@ order they first appear (an STL stores every corner once per triangle).  PCL's P
 (ASCII, binary and binary_compressed) is decoded with ``pypcd4`` and LAS/LAZ with
 ``laspy`` (LAZ through its ``lazrs`` backend), each after the header's counts and the
 data's size have been checked here; their scalar fields (PCD) and dimensions (LAS:
-intensity, classification, colour, ...) become the properties.
+intensity, classification, colour, ...) become the properties.  ASTM E57 is read by ``pye57``
+(libE57Format): every scan in the file's common frame, without the points marked invalid.
+LAZ and E57 are decoded in a child process (:mod:`volseg._decoder_child`): their native
+decoders can take a whole process down on a damaged file.
 """
 
 from __future__ import annotations
@@ -40,14 +43,14 @@ from .errors import DegenerateInput, InputError, LimitExceeded, ParseError, Unsu
 
 log = logging.getLogger(__name__)
 
-SUPPORTED_FORMATS = ("ply", "xyz", "txt", "csv", "off", "npy", "obj", "stl", "pcd", "las", "laz")
+SUPPORTED_FORMATS = ("ply", "xyz", "txt", "csv", "off", "npy", "obj", "stl", "pcd", "las", "laz", "e57")
 
 _SUFFIX_FORMATS = {f".{fmt}": fmt for fmt in SUPPORTED_FORMATS}
 # Suffixes we recognise but do not read: better a clear refusal than a sniffing guess.
 _UNSUPPORTED_SUFFIXES = {
     ".gz": "compressed input", ".zip": "compressed input", ".bz2": "compressed input",
     ".xz": "compressed input", ".zst": "compressed input", ".7z": "compressed input",
-    ".npz": "NPZ archives", ".e57": "E57", ".vtk": "VTK", ".vtp": "VTK XML", ".ptx": "PTX",
+    ".npz": "NPZ archives", ".vtk": "VTK", ".vtp": "VTK XML", ".ptx": "PTX",
     ".pts": "PTS", ".glb": "glTF", ".gltf": "glTF", ".xyzrgb": "XYZRGB",
     # volume meshes (libigl's tutorial data has .mesh): their text would otherwise be read as columns
     ".mesh": "MEDIT meshes", ".msh": "Gmsh meshes", ".wrl": "VRML", ".dae": "COLLADA", ".fbx": "FBX",
@@ -82,7 +85,8 @@ class PointCloud:
         type in native byte order, N rows; for text and NPY input with more than
         three columns the columns as float fields ``x, y, z, <name>...``; for PCD its
         scalar fields, for LAS/LAZ x, y, z (scaled, float64) and every other
-        dimension; else None (OFF, OBJ, STL).
+        dimension, for E57 x, y, z, the fields every scan has and ``scan``; else
+        None (OFF, OBJ, STL).
     format : str
         The format that was read (one of :data:`SUPPORTED_FORMATS`).
     source : str or None
@@ -121,10 +125,10 @@ def read_cloud(
     ----------
     source : path or bytes
         A file path (``str`` or ``os.PathLike``) or the file's content.
-    format : {'ply', 'xyz', 'txt', 'csv', 'off', 'npy', 'obj', 'stl', 'pcd', 'las', 'laz'}, optional
+    format : {'ply', 'xyz', 'txt', 'csv', 'off', 'npy', 'obj', 'stl', 'pcd', 'las', 'laz', 'e57'}, optional
         Overrides detection. Without it the suffix of ``filename`` (or of the path)
-        decides, and without a known suffix the content is sniffed: PLY, NumPy and
-        LAS magic, a binary STL's size, a PCD header, the ``OFF``, ``solid`` (ASCII
+        decides, and without a known suffix the content is sniffed: PLY, NumPy, LAS
+        and E57 magic, a binary STL's size, a PCD header, the ``OFF``, ``solid`` (ASCII
         STL) or OBJ keywords, else text columns.
     filename : str, optional
         Name of the upload when ``source`` is bytes; used for the suffix and as
@@ -215,7 +219,7 @@ def _choose_format(data: bytes, format: str | None, name: str | None) -> str:
     sniffed = _sniff_format(data)
     if sniffed is None:
         raise UnsupportedFormat(
-            "unrecognised content: not PLY, OFF, NPY, OBJ, STL, PCD or LAS, and not text columns of numbers",
+            "unrecognised content: not PLY, OFF, NPY, OBJ, STL, PCD, LAS or E57, and not text columns of numbers",
             where="file",
         )
     return sniffed
@@ -238,6 +242,8 @@ def _sniff_format(data: bytes) -> str | None:
         return "ply"
     if data.startswith(b"LASF"):
         return "laz" if _las_is_compressed(data) else "las"
+    if data.startswith(_E57_SIGNATURE):
+        return "e57"
     # Before the text test: a binary STL's header may say "solid" (SolidWorks writes that).
     if _is_binary_stl(data):
         return "stl"
@@ -1016,18 +1022,19 @@ def _check_las_layout(data: bytes) -> None:
 def _read_las(data: bytes, max_points: int | None):
     """ASPRS LAS and LAZ by laspy: the header's count and the data size checked first.
 
-    LAZ is decompressed in a child process (:mod:`volseg._laz_child`), then read as LAS.
+    LAZ is decompressed in a child process (:mod:`volseg._decoder_child`), then read as LAS.
     """
     import laspy  # imported here: only LAS/LAZ input needs it
 
-    from ._laz_child import decompress_laz
+    from ._decoder_child import decode_in_child
 
     header = _las_header(laspy, data)
     count = int(header.point_count)
     _check_count(count, max_points, where="header")
     if header.are_points_compressed:
         expected = int(header.offset_to_point_data) + count * int(header.point_format.size)
-        data = decompress_laz(data, expected_bytes=expected, timeout=_LAZ_TIMEOUT_S + count * _LAZ_S_PER_POINT)
+        data = decode_in_child("laz", data, memory_bytes=4 * expected + 2 * len(data),
+                               timeout=_CHILD_TIMEOUT_S + count * _CHILD_S_PER_POINT)
         header = _las_header(laspy, data)
         if header.are_points_compressed or int(header.point_count) != count:
             raise ParseError("the decompressed LAZ does not match its header", where="file")
@@ -1046,9 +1053,10 @@ def _read_las(data: bytes, max_points: int | None):
     return points, _las_dimensions(las, points), lambda i: f"point {i}"
 
 
-# Time a LAZ child may take: a fixed allowance for starting Python, and lazrs's pace with room to spare.
-_LAZ_TIMEOUT_S = 60.0
-_LAZ_S_PER_POINT = 2e-5
+# Time a decoder child may take: a fixed allowance for starting Python, and the decoders' pace
+# (LAZ about 1.5 M points/s, E57 faster) with room to spare.
+_CHILD_TIMEOUT_S = 60.0
+_CHILD_S_PER_POINT = 2e-5
 
 
 def _las_header(laspy, data: bytes):
@@ -1079,6 +1087,34 @@ def _las_dimensions(las, points: np.ndarray) -> np.ndarray:
     return table
 
 
+# --------------------------------------------------------------------------- E57
+
+# ASTM E2807's file signature, the first 8 bytes of every E57 file.
+_E57_SIGNATURE = b"ASTM-E57"
+# The E57 child's allowance per point announced: its buffers (x, y, z, intensity, colours, row and
+# column, state: 40 bytes), the combined table (about as much again) and the NPY copy, with room.
+_E57_BYTES_PER_POINT = 160
+
+
+def _read_e57(data: bytes, max_points: int | None):
+    """ASTM E57 by pye57 (libE57Format) in a child process: every scan, in the file's common frame.
+
+    Each scan's pose (rotation and translation) is applied, points the scanner marked invalid are
+    left out, and spherical scans are converted; the points come scan after scan, with the fields
+    every scan has (``intensity``, ``red green blue``, ``rowIndex columnIndex``) and ``scan``.
+    """
+    from ._decoder_child import decode_in_child
+
+    if not data.startswith(_E57_SIGNATURE):
+        raise ParseError("not an E57 file: it does not start with the signature 'ASTM-E57'", where="header")
+    budget = max_points if max_points else max(len(data) // 4, 1)  # no limit: room for a point per 4 bytes
+    table_bytes = decode_in_child("e57", data, memory_bytes=_E57_BYTES_PER_POINT * budget + 2 * len(data),
+                                  timeout=_CHILD_TIMEOUT_S + budget * _CHILD_S_PER_POINT, max_points=max_points)
+    table = np.load(io.BytesIO(table_bytes), allow_pickle=False)
+    points = _as_points(np.stack([table["x"], table["y"], table["z"]], axis=1))
+    return points, table, lambda i: f"point {i}"
+
+
 _READERS = {
     "ply": _read_ply,
     "xyz": _read_text_columns,
@@ -1091,4 +1127,5 @@ _READERS = {
     "pcd": _read_pcd,
     "las": _read_las,
     "laz": _read_las,
+    "e57": _read_e57,
 }

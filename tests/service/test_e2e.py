@@ -203,7 +203,16 @@ def test_labelled_ply_download(client, dumbbell, first_job):
     assert ascii_ply.content.startswith(b"ply\nformat ascii")
 
 
-def test_raw_uploads_are_read_by_their_content_type_or_their_content(client):
+def _e57_of(points: np.ndarray, folder) -> bytes:
+    import pye57
+
+    writer = pye57.E57(str(folder / "scan.e57"), mode="w")
+    writer.write_scan_raw({"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2]})
+    writer.close()
+    return (folder / "scan.e57").read_bytes()
+
+
+def test_raw_uploads_are_read_by_their_content_type_or_their_content(client, tmp_path):
     """Each format as a raw body without a filename: its Content-Type, or sniffing, picks the reader."""
     import laspy
     import trimesh
@@ -227,6 +236,7 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client):
         ("application/vnd.las", las.getvalue(), "las"),
         ("text/plain", mesh.export(file_type="obj", digits=12).encode(), "obj"),  # sniffed
         ("application/octet-stream", mesh.export(file_type="stl_ascii").encode(), "stl"),  # sniffed
+        ("application/octet-stream", _e57_of(pts, tmp_path), "e57"),  # sniffed
     ]
     # one cloud, so one id; the view describes the cloud as first uploaded (PLY), so the reader shows in the id:
     # a wrong one would refuse the body or read other points

@@ -118,6 +118,21 @@ def las(points, *, compressed=False) -> bytes:
     return buf.getvalue()
 
 
+def e57(points) -> bytes:
+    import tempfile
+
+    import pye57
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = f"{folder}/scan.e57"
+        writer = pye57.E57(path, mode="w")
+        pts = np.atleast_2d(points)
+        writer.write_scan_raw({"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]})
+        writer.close()
+        with open(path, "rb") as handle:
+            return handle.read()
+
+
 def stl_binary(points, triangles=None) -> bytes:
     """Binary STL of consecutive point triples; ``triangles`` overrides the count in the header."""
     corners = np.ascontiguousarray(np.atleast_2d(points)[: len(points) // 3 * 3], dtype="<f4").reshape(-1, 9)
@@ -243,8 +258,8 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
        "unsupported_media_type", r"image/png")
     up("Content-Type application/json for a cloud", g, raw(b'{"points": []}', "application/json"), 415,
        "unsupported_media_type", r"application/json")
-    up("?format=e57", g, raw(dumbbell, format="e57"), 415, "unsupported_format", r"unsupported format 'e57'")
-    up("filename scan.e57", g, upload("scan.e57", dumbbell), 415, "unsupported_format", r"E57")
+    up("?format=ptx", g, raw(dumbbell, format="ptx"), 415, "unsupported_format", r"unsupported format 'ptx'")
+    up("filename scan.ptx", g, upload("scan.ptx", dumbbell), 415, "unsupported_format", r"PTX")
     bomb = gzip.compress(b"0 0 0\n" * (64 * 1024 * 1024 // 6), 9)  # 64 MiB of text in ~0.1 MiB
     up("gzip body with Content-Encoding: gzip (decompression bomb)", g,
        {"content": bomb, "headers": {"Content-Type": "text/plain", "Content-Encoding": "gzip"},
@@ -283,7 +298,7 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
        r"larger than the limit of 2097152")
 
     # ------------------------------------------------------------------ mesh and scanner formats
-    g = "OBJ, STL, PCD, LAS/LAZ"
+    g = "OBJ, STL, PCD, LAS/LAZ, E57"
     up("PCD announcing 10^12 points", g, upload("h.pcd", pcd(good[:3], count=10**12)), 413, "limit_exceeded",
        r"announces 1000000000000 points")
     up("PCD binary, truncated", g, upload("t.pcd", pcd(good)[:-100]), 400, "parse_error",
@@ -304,9 +319,15 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     record = laz_good.index(b"laszip encoded") - 2 + 54
     up("LAZ with a damaged chunk size (the decoder panics)", g,
        upload("c.laz", laz_good[:record + 12] + struct.pack("<I", 1) + laz_good[record + 16:]), 400,
-       "parse_error", r"could not decompress the LAZ")
+       "parse_error", r"could not decode the LAZ")
+    e57_good = e57(good)
+    up("E57 cut in half", g, upload("h.e57", e57_good[: len(e57_good) // 2]), 400, "parse_error",
+       r"could not decode the E57: E57Exception")
+    flipped = bytearray(e57_good)
+    flipped[len(flipped) // 3] ^= 0xFF
+    up("E57 with a flipped byte", g, upload("f.e57", bytes(flipped)), 400, "parse_error", r"checksum mismatch")
     up("LAZ cut in half", g, upload("h.laz", laz_good[: len(laz_good) // 2]), 400, "parse_error",
-       r"could not decompress the LAZ")
+       r"could not decode the LAZ")
     up("binary STL, header announcing more triangles", g, upload("p.stl", stl_binary(good, triangles=101)), 400,
        "parse_error", r"announces 101 triangles \(5134 bytes\) but the file has 5084 bytes")
     up("ASCII STL, a facet with two vertices", g,

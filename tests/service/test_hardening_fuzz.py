@@ -27,6 +27,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 import types
 from pathlib import Path
@@ -186,11 +187,22 @@ def _las(pts, compressed: bool) -> bytes:
     return buf.getvalue()
 
 
+def _e57(pts) -> bytes:
+    import pye57
+
+    with tempfile.TemporaryDirectory() as folder:
+        writer = pye57.E57(f"{folder}/fuzz.e57", mode="w")
+        if len(pts):  # pye57 cannot write an empty scan; no scan at all is a valid E57 of no points
+            writer.write_scan_raw({"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]})
+        writer.close()
+        return Path(f"{folder}/fuzz.e57").read_bytes()
+
+
 @st.composite
 def valid_files(draw):
     pts = draw(clouds())
     kind = draw(st.sampled_from(["ply-ascii", "ply-le", "ply-be", "xyz", "csv", "off", "npy", "npy-structured",
-                                 "obj", "stl", "stl-ascii", "pcd-ascii", "pcd-binary", "las", "laz"]))
+                                 "obj", "stl", "stl-ascii", "pcd-ascii", "pcd-binary", "las", "laz", "e57"]))
     if kind.startswith("ply"):
         fmt = {"ply-ascii": "ascii", "ply-le": "binary_little_endian", "ply-be": "binary_big_endian"}[kind]
         data, suffix = _ply(pts, fmt, draw(st.booleans()), draw(st.booleans())), ".ply"
@@ -210,6 +222,8 @@ def valid_files(draw):
         data, suffix = _pcd(pts, kind[4:]), ".pcd"
     elif kind in ("las", "laz"):
         data, suffix = _las(pts, kind == "laz"), f".{kind}"
+    elif kind == "e57":
+        data, suffix = _e57(pts), ".e57"
     else:
         data, suffix = _npy(pts, kind == "npy-structured"), ".npy"
     return data, suffix
@@ -329,11 +343,12 @@ def test_generated_ply_headers(ingest, data, hint):
 @given(data=st.one_of(st.binary(max_size=2000),
                       st.tuples(st.sampled_from([b"ply\n", b"OFF\n", b"\x93NUMPY", b"\x93NUMPY\x01\x00", b"x,y,z\n",
                                                  b"\xef\xbb\xbf", b"\x1f\x8b\x08", b"LASF", b"solid ", b"v 0 0 0\n",
-                                                 b"VERSION .7\nFIELDS x y z\n"]), st.binary(max_size=600))
+                                                 b"VERSION .7\nFIELDS x y z\n", b"ASTM-E57"]),
+                                st.binary(max_size=600))
                       .map(lambda t: t[0] + t[1])),
        hint=st.sampled_from(["suffix", "format", "sniff"]), suffix=st.sampled_from([".ply", ".xyz", ".off", ".npy",
                                                                                    ".csv", ".txt", ".obj", ".stl",
-                                                                                   ".pcd", ".las", ".laz"]))
+                                                                                   ".pcd", ".las", ".laz", ".e57"]))
 def test_random_bytes(ingest, data, hint, suffix):
     ingest(*_hinted(data, suffix, hint))
 

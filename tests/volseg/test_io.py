@@ -503,8 +503,8 @@ def test_npy_errors():
 
 
 def test_unsupported_formats_and_unreadable_paths(tmp_path):
-    with pytest.raises(UnsupportedFormat, match="unsupported format 'e57'; supported: .*pcd, las, laz"):
-        read_cloud(b"v 0 0 0\n", "e57")
+    with pytest.raises(UnsupportedFormat, match="unsupported format 'ptx'; supported: .*pcd, las, laz, e57"):
+        read_cloud(b"v 0 0 0\n", "ptx")
     with pytest.raises(UnsupportedFormat, match=r"PTS \(\.pts\) is not supported"):
         read_cloud(b"3\n0 0 0 1 2 3 4\n", filename="scan.pts")
     with pytest.raises(UnsupportedFormat, match="compressed"):
@@ -953,7 +953,7 @@ def test_damaged_laz_chunk_size_cannot_take_the_process_down(chunk_size):
     try:
         cloud = read_cloud(damaged)
     except ParseError as exc:
-        assert exc.message.startswith("could not decompress the LAZ: ") and len(exc.message) > 32
+        assert exc.message.startswith("could not decode the LAZ: ") and len(exc.message) > 32
     else:
         np.testing.assert_array_equal(cloud.points[:, 0], np.asarray(las.x))
 
@@ -992,10 +992,81 @@ def test_obj_errors_name_the_line():
     assert e.value.where == "line 3"
 
 
+def _e57_bytes(tmp_path, scans: list[dict], poses: list[tuple | None]) -> bytes:
+    """An E57 written by pye57 (libE57Format): one scan per dict, each with a pose or none."""
+    pye57 = pytest.importorskip("pye57")
+    path = tmp_path / f"scans-{len(list(tmp_path.iterdir()))}.e57"
+    e57 = pye57.E57(str(path), mode="w")
+    for scan, pose in zip(scans, poses):
+        rotation, translation = pose if pose else (None, None)
+        e57.write_scan_raw(scan, rotation=rotation, translation=translation)
+    e57.close()
+    return path.read_bytes()
+
+
+def _e57_scan(n: int, *, invalid_every: int = 0, colours: bool = True) -> dict:
+    x, y, z = _cloud(n).T  # exact in float32, as pye57 stores them
+    scan = {"cartesianX": x, "cartesianY": y, "cartesianZ": z, "intensity": RNG.random(n).astype(np.float32)}
+    if colours:
+        for channel in ("colorRed", "colorGreen", "colorBlue"):
+            scan[channel] = RNG.integers(0, 256, n).astype(np.uint8)
+    if invalid_every:
+        scan["cartesianInvalidState"] = (np.arange(n) % invalid_every == 0).astype(np.int8)
+    return scan
+
+
+def test_e57_scans_come_in_their_common_frame_without_invalid_points(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    first, second = _e57_scan(60, invalid_every=7), _e57_scan(40)
+    angle = 0.7
+    quaternion = np.array([np.cos(angle / 2), 0.3, 0.5, np.sin(angle / 2)])  # w, x, y, z as E57 stores it
+    quaternion /= np.linalg.norm(quaternion)
+    translation = np.array([100.0, -20.0, 3.5])
+    data = _e57_bytes(tmp_path, [first, second], [(quaternion, translation), None])
+    for cloud in (read_cloud(data, filename="site.e57"), read_cloud(data)):
+        assert cloud.format == "e57"
+        keep = first["cartesianInvalidState"] == 0
+        local = np.stack([first["cartesianX"], first["cartesianY"], first["cartesianZ"]], axis=1)[keep]
+        rotation = Rotation.from_quat(np.r_[quaternion[1:], quaternion[0]])  # scipy is scalar-last
+        expected = np.r_[rotation.apply(local) + translation,
+                         np.stack([second["cartesianX"], second["cartesianY"], second["cartesianZ"]], axis=1)]
+        np.testing.assert_allclose(cloud.points, expected, rtol=0, atol=1e-12)
+        props = cloud.properties
+        assert props.dtype.names == ("x", "y", "z", "red", "green", "blue", "intensity", "scan")
+        np.testing.assert_array_equal(props["intensity"], np.r_[first["intensity"][keep], second["intensity"]])
+        np.testing.assert_array_equal(props["red"], np.r_[first["colorRed"][keep], second["colorRed"]])
+        np.testing.assert_array_equal(props["scan"], np.r_[np.zeros(keep.sum()), np.ones(40)])
+
+
+def test_e57_fields_not_in_every_scan_are_left_out_and_limits_hold(tmp_path):
+    data = _e57_bytes(tmp_path, [_e57_scan(30), _e57_scan(30, colours=False)], [None, None])
+    cloud = read_cloud(data)
+    assert cloud.properties.dtype.names == ("x", "y", "z", "intensity", "scan")
+    with pytest.raises(LimitExceeded, match="announces 60 points in 2 scans, more than the limit of 59") as e:
+        read_cloud(data, max_points=59)
+    assert e.value.where == "header"
+    assert read_cloud(data, max_points=60).n_points == 60
+
+
+def test_damaged_e57_files_fail_with_a_reason(tmp_path):
+    data = _e57_bytes(tmp_path, [_e57_scan(200)], [None])
+    with pytest.raises(ParseError, match="could not decode the E57: ") as e:
+        read_cloud(data[: len(data) // 2])
+    assert len(e.value.message) > len("could not decode the E57: ") + 10
+    flipped = bytearray(data)
+    flipped[len(data) // 3] ^= 0xFF  # the pages' CRC catches it
+    with pytest.raises(ParseError, match="could not decode the E57"):
+        read_cloud(bytes(flipped))
+    with pytest.raises(ParseError, match="signature 'ASTM-E57'"):
+        read_cloud(b"not an e57 file at all", "e57")
+
+
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cut=st.integers(min_value=0, max_value=4000), flips=st.lists(st.tuples(st.integers(0, 4000),
                                                                               st.integers(0, 255)), max_size=4),
-       fmt=st.sampled_from(["pcd_ascii", "pcd_binary", "pcd_compressed", "las", "laz", "stl", "stl_ascii", "obj"]))
+       fmt=st.sampled_from(["pcd_ascii", "pcd_binary", "pcd_compressed", "las", "laz", "stl", "stl_ascii", "obj",
+                            "e57"]))
 def test_damaged_mesh_and_scanner_files_raise_only_volseg_errors(cut, flips, fmt):
     _read_damaged(_damage_original(fmt, _cloud(30)), cut, flips)
 
@@ -1006,4 +1077,10 @@ def _damage_original(fmt: str, points: np.ndarray) -> bytes:
                           np.arange(points.shape[0], dtype=np.uint16))
     if fmt in ("las", "laz"):
         return _las_bytes(points * 10, compressed=fmt == "laz")[0]
+    if fmt == "e57":
+        import tempfile
+        from pathlib import Path
+
+        with tempfile.TemporaryDirectory() as folder:
+            return _e57_bytes(Path(folder), [_e57_scan(points.shape[0])], [None])
     return _export(_mesh_of(points), fmt)
