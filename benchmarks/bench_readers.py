@@ -4,7 +4,7 @@
 
 The cloud (N points, an ``intensity`` field where the format has one) is written by the
 libraries that own the formats — plyfile, numpy, trimesh (OBJ, STL: N/3 triangles, so every
-vertex once), pypcd4, laspy, pye57 — and read back with :func:`volseg.io.read_cloud` as the upload
+vertex once), pypcd4, laspy, pye57; PTS and PTX by numpy's savetxt — and read back with :func:`volseg.io.read_cloud` as the upload
 path does; the table gives the file size and the fastest of ``--repeat`` reads.  LAZ includes
 starting its decoder's child process, and so does E57 (see ``volseg/_decoder_child.py``).
 """
@@ -104,11 +104,26 @@ def _e57(points, intensity) -> bytes:
         return Path(f"{folder}/scan.e57").read_bytes()
 
 
+def _pts(points, intensity) -> bytes:
+    out = io.BytesIO()
+    out.write(f"{len(points)}\n".encode())
+    np.savetxt(out, np.c_[points, intensity.astype(np.int64) - 32768], fmt=["%.4f"] * 3 + ["%d"])
+    return out.getvalue()
+
+
+def _ptx(points, intensity) -> bytes:
+    """One scan of N × 1 cells, identity pose (the matrix is applied all the same)."""
+    out = io.BytesIO()
+    out.write(f"{len(points)}\n1\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n".encode())
+    np.savetxt(out, np.c_[points, intensity / 65535], fmt=["%.4f"] * 3 + ["%.5f"])
+    return out.getvalue()
+
+
 WRITERS = {
     "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
     "stl (binary)": (_stl, "stl"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
     "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
-    "laz": (_las(True), "laz"), "e57": (_e57, "e57"),
+    "laz": (_las(True), "laz"), "e57": (_e57, "e57"), "pts": (_pts, "pts"), "ptx": (_ptx, "ptx"),
 }
 
 

@@ -371,7 +371,8 @@ _UPLOAD_BODY = {
     "description": "The cloud: multipart field `file`, or the raw file as the body (its Content-Type, and a "
     "filename via `?filename=`/`Content-Disposition` or a `?format=` hint). Formats: PLY (ASCII or binary), "
     "XYZ/TXT/CSV columns, OFF, NPY (N×3), OBJ and STL (their vertices), PCD (ASCII, binary, binary_compressed), "
-    "LAS, LAZ and E57 (every scan in the file's frame). A raw body's Content-Type may name the format too (model/obj, model/stl, application/vnd.las, "
+    "LAS, LAZ and E57 (every scan in the file's frame), Leica PTS and PTX. A raw body's Content-Type may name "
+    "the format too (model/obj, model/stl, application/vnd.las, "
     "application/vnd.laszip, model/off, ...; see docs/service.md, 'Input formats').",
     "required": True,
     "content": {
@@ -397,8 +398,8 @@ FormatHint = Annotated[
     str | None,
     Query(
         pattern=r"^[A-Za-z0-9]{1,10}$",
-        description="Format of the cloud: ply, xyz, txt, csv, off, npy, obj, stl, pcd, las, laz or e57 (default: from "
-        "the Content-Type, else the filename, else the content). Another value is a 415.",
+        description="Format of the cloud: ply, xyz, txt, csv, off, npy, obj, stl, pcd, las, laz, e57, pts or ptx "
+        "(default: from the filename, else the Content-Type, else the content). Another value is a 415.",
     ),
 ]
 FilenameHint = Annotated[

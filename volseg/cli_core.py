@@ -24,6 +24,7 @@ from .params import DensityParams, EigenParams, GridParams, SegmentationParams
 log = logging.getLogger(__name__)
 
 _STATE = "state"
+_INPUT_HELP = "point cloud: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD, LAS, LAZ, E57, PTS or PTX"
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -501,7 +502,7 @@ def register(sub) -> None:
     p = sub.add_parser("eigen", help="volumetric Laplace–Beltrami eigenpairs of a point cloud", formatter_class=fmt,
                        description="Compute the k smallest eigenpairs of the level-set Laplace–Beltrami operator "
                                    "on Ω = {φ ≥ 1} and write them to OUTDIR.")
-    p.add_argument("input", help="point cloud: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD, LAS, LAZ or E57")
+    p.add_argument("input", help=_INPUT_HELP)
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory")
     p.add_argument("--progress", action="store_true", help="progress lines even when stderr is not a terminal")
     _add_density_grid_options(p)
@@ -510,7 +511,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("segment", help="segment a point cloud into parts (writes a labelled PLY)", formatter_class=fmt,
                        description="Run density, eigensolve and VPCMS segmentation and write a labelled PLY.")
-    p.add_argument("input", help="point cloud: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD, LAS, LAZ or E57")
+    p.add_argument("input", help=_INPUT_HELP)
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT.ply", help="labelled PLY to write")
     p.add_argument("--labels", default=None, metavar="OUT.npy",
                    help="also write the labels; the suffix picks the format: .npy, .json or .csv")

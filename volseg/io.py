@@ -1,4 +1,4 @@
-"""Reading point clouds: PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD, LAS/LAZ and E57 into one :class:`PointCloud`.
+"""Reading point clouds (PLY, XYZ/TXT/CSV, OFF, NPY, OBJ, STL, PCD, LAS/LAZ, E57, PTS/PTX) into a :class:`PointCloud`.
 
 Every reader follows the same rules:
 
@@ -21,7 +21,9 @@ data's size have been checked here; their scalar fields (PCD) and dimensions (LA
 intensity, classification, colour, ...) become the properties.  ASTM E57 is read by ``pye57``
 (libE57Format): every scan in the file's common frame, without the points marked invalid.
 LAZ and E57 are decoded in a child process (:mod:`volseg._decoder_child`): their native
-decoders can take a whole process down on a damaged file.
+decoders can take a whole process down on a damaged file.  Leica's text formats are read
+here: PTS (blocks of a count and rows ``x y z [intensity] [r g b]``) and PTX (scans of a
+10-line header with the scan's 4×4 matrix, which is applied).
 """
 
 from __future__ import annotations
@@ -43,15 +45,15 @@ from .errors import DegenerateInput, InputError, LimitExceeded, ParseError, Unsu
 
 log = logging.getLogger(__name__)
 
-SUPPORTED_FORMATS = ("ply", "xyz", "txt", "csv", "off", "npy", "obj", "stl", "pcd", "las", "laz", "e57")
+SUPPORTED_FORMATS = ("ply", "xyz", "txt", "csv", "off", "npy", "obj", "stl", "pcd", "las", "laz", "e57", "pts", "ptx")
 
 _SUFFIX_FORMATS = {f".{fmt}": fmt for fmt in SUPPORTED_FORMATS}
 # Suffixes we recognise but do not read: better a clear refusal than a sniffing guess.
 _UNSUPPORTED_SUFFIXES = {
     ".gz": "compressed input", ".zip": "compressed input", ".bz2": "compressed input",
     ".xz": "compressed input", ".zst": "compressed input", ".7z": "compressed input",
-    ".npz": "NPZ archives", ".vtk": "VTK", ".vtp": "VTK XML", ".ptx": "PTX",
-    ".pts": "PTS", ".glb": "glTF", ".gltf": "glTF", ".xyzrgb": "XYZRGB",
+    ".npz": "NPZ archives", ".vtk": "VTK", ".vtp": "VTK XML", ".glb": "glTF", ".gltf": "glTF",
+    ".xyzrgb": "XYZRGB",
     # volume meshes (libigl's tutorial data has .mesh): their text would otherwise be read as columns
     ".mesh": "MEDIT meshes", ".msh": "Gmsh meshes", ".wrl": "VRML", ".dae": "COLLADA", ".fbx": "FBX",
     ".3ds": "3DS",
@@ -85,8 +87,8 @@ class PointCloud:
         type in native byte order, N rows; for text and NPY input with more than
         three columns the columns as float fields ``x, y, z, <name>...``; for PCD its
         scalar fields, for LAS/LAZ x, y, z (scaled, float64) and every other
-        dimension, for E57 x, y, z, the fields every scan has and ``scan``; else
-        None (OFF, OBJ, STL).
+        dimension, for E57 x, y, z, the fields every scan has and ``scan``, for
+        PTS/PTX the intensity and colours (and PTX's ``scan``); else None (OFF, OBJ, STL).
     format : str
         The format that was read (one of :data:`SUPPORTED_FORMATS`).
     source : str or None
@@ -125,11 +127,13 @@ def read_cloud(
     ----------
     source : path or bytes
         A file path (``str`` or ``os.PathLike``) or the file's content.
-    format : {'ply', 'xyz', 'txt', 'csv', 'off', 'npy', 'obj', 'stl', 'pcd', 'las', 'laz', 'e57'}, optional
+    format : str, optional
+        One of :data:`SUPPORTED_FORMATS`: 'ply', 'xyz', 'txt', 'csv', 'off', 'npy', 'obj',
+        'stl', 'pcd', 'las', 'laz', 'e57', 'pts', 'ptx'.
         Overrides detection. Without it the suffix of ``filename`` (or of the path)
         decides, and without a known suffix the content is sniffed: PLY, NumPy, LAS
         and E57 magic, a binary STL's size, a PCD header, the ``OFF``, ``solid`` (ASCII
-        STL) or OBJ keywords, else text columns.
+        STL) or OBJ keywords, PTS's and PTX's count lines, else text columns.
     filename : str, optional
         Name of the upload when ``source`` is bytes; used for the suffix and as
         :attr:`PointCloud.source`.
@@ -257,16 +261,22 @@ def _sniff_format(data: bytes) -> str | None:
         text = codecs.getincrementaldecoder("utf-8")().decode(head, final=False)
     except UnicodeDecodeError:
         return None
-    for line in text.splitlines():
-        content = line.split("#", 1)[0].split()
-        if content:
-            if _OFF_KEYWORD.match(content[0]):
-                return "off"
-            if content[0] == "solid":
-                return "stl"
-            if content[0] in _OBJ_KEYWORDS:
-                return "obj"
-            return "xyz"
+    contents = (line.split("#", 1)[0].split() for line in text.splitlines())
+    first, second = next((c for c in contents if c), None), next((c for c in contents if c), None)
+    if first is None:
+        return "xyz"
+    if _OFF_KEYWORD.match(first[0]):
+        return "off"
+    if first[0] == "solid":
+        return "stl"
+    if first[0] in _OBJ_KEYWORDS:
+        return "obj"
+    # Leica's text formats start with counts: a PTS its points, a PTX a scan's columns and rows
+    if len(first) == 1 and first[0].isdigit() and second is not None:
+        if len(second) == 1 and second[0].isdigit():
+            return "ptx"
+        if len(second) >= 3:
+            return "pts"
     return "xyz"
 
 
@@ -850,7 +860,8 @@ def _stl_ascii_corners(data: bytes) -> tuple[np.ndarray, np.ndarray]:
                                  where=f"line {number}") from exc
         raise ParseError(f"malformed ASCII STL vertex data: {exc}", where="file") from exc
     if corners.shape[1] != 3:
-        raise ParseError(f"expected 'vertex x y z', found {corners.shape[1]} values", where=f"line {corner_lines[0][0]}")
+        raise ParseError(f"expected 'vertex x y z', found {corners.shape[1]} values",
+                         where=f"line {corner_lines[0][0]}")
     return corners, np.array([number for number, _ in corner_lines])
 
 
@@ -1087,6 +1098,135 @@ def _las_dimensions(las, points: np.ndarray) -> np.ndarray:
     return table
 
 
+# --------------------------------------------------------------------------- PTS / PTX (Leica)
+
+# The columns of a Leica PTS or PTX row after x y z, by how many there are.
+_LEICA_COLUMNS = {3: (), 4: ("intensity",), 6: ("red", "green", "blue"), 7: ("intensity", "red", "green", "blue")}
+
+
+def _count_line(content: str, number: int, what: str) -> int:
+    """The one non-negative integer of a count line, or a ParseError naming the line."""
+    fields = content.split()
+    if len(fields) != 1 or not fields[0].isdigit():
+        raise ParseError(f"expected {what} (one whole number), found {content.strip()[:60]!r}", where=f"line {number}")
+    return int(fields[0])
+
+
+def _leica_table(rows: list[tuple[int, str]], fmt: str) -> np.ndarray:
+    """The rows' numbers, one row per line, all with the same 3, 4, 6 or 7 columns."""
+    if not rows:
+        return np.empty((0, 3))
+    try:
+        table = np.loadtxt([content for _, content in rows], dtype=np.float64, comments=None, ndmin=2)
+    except ValueError as exc:
+        raise _locate_vertex_error(rows, exc, fmt, "x y z [intensity] [r g b]") from exc
+    if table.shape[1] not in _LEICA_COLUMNS:
+        raise ParseError(f"a {fmt} row has x y z, then an intensity and/or r g b: 3, 4, 6 or 7 values, "
+                         f"found {table.shape[1]}", where=f"line {rows[0][0]}")
+    return table
+
+
+def _leica_properties(table: np.ndarray, scan: np.ndarray | None = None) -> np.ndarray | None:
+    """x, y, z, the row's intensity (float32) and colours (bytes where they are, as usual, whole
+    numbers 0–255; floats otherwise, as some writers give 0–1), and the scan index of a PTX."""
+    names = _LEICA_COLUMNS[table.shape[1]]
+    if not names and scan is None:
+        return None
+    fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
+    for column, name in enumerate(names, start=3):
+        values = table[:, column]
+        is_byte = name != "intensity" and bool(np.all((values >= 0) & (values <= 255) & (values == np.round(values))))
+        fields.append((name, "u1" if is_byte else "f4"))
+    out = np.empty(table.shape[0], dtype=fields + ([("scan", "u2")] if scan is not None else []))
+    for column, (name, _) in enumerate(fields):
+        out[name] = table[:, column]
+    if scan is not None:
+        out["scan"] = scan
+    return out
+
+
+def _read_pts(data: bytes, max_points: int | None):
+    """Leica PTS: blocks of a point count line and that many ``x y z [intensity] [r g b]`` rows.
+
+    A file without the count line (some tools write the rows alone) is read as columns.
+    """
+    lines = _significant_lines(_decode_text(data))
+    if lines and len(lines[0][1].split()) != 1:
+        return _read_text_columns(data, max_points)
+    rows, k, total = [], 0, 0
+    while k < len(lines):
+        number, content = lines[k]
+        count = _count_line(content, number, "a PTS block's point count")
+        total += count
+        _check_count(total, max_points, where=f"line {number}")
+        block = lines[k + 1:k + 1 + count]
+        if len(block) < count:
+            raise ParseError(f"truncated PTS: the block at line {number} announces {count} points but "
+                             f"{len(block)} rows follow", where=f"line {number}")
+        rows += block
+        k += 1 + count
+    table = _leica_table(rows, "PTS")
+    line_numbers = np.array([number for number, _ in rows])
+    return _as_points(table[:, :3]), _leica_properties(table), lambda i: f"line {line_numbers[i]}"
+
+
+# A PTX scan's header: columns, rows, the scanner's position and axes (4 lines of 3 numbers),
+# and the 4×4 matrix that takes the scan into the common frame (4 lines of 4).
+_PTX_HEADER_LINES = 10
+
+
+def _read_ptx(data: bytes, max_points: int | None):
+    """Leica PTX: scans of a 10-line header and columns × rows ``x y z intensity [r g b]`` rows.
+
+    Each scan's points are taken into the common frame by its matrix (row vectors, the
+    translation in the last row: p' = p R + t); the grid's missing points, written as
+    ``0 0 0``, are left out.
+    """
+    lines = _significant_lines(_decode_text(data))
+    rows, transforms, sizes, k, total = [], [], [], 0, 0
+    while k < len(lines):
+        header = lines[k:k + _PTX_HEADER_LINES]
+        if len(header) < _PTX_HEADER_LINES:
+            raise ParseError(f"truncated PTX: a scan header has {_PTX_HEADER_LINES} lines, {len(header)} follow",
+                             where=f"line {header[0][0]}")
+        columns = _count_line(header[0][1], header[0][0], "a PTX scan's number of columns")
+        grid_rows = _count_line(header[1][1], header[1][0], "a PTX scan's number of rows")
+        count = columns * grid_rows
+        total += count
+        _check_count(total, max_points, where=f"line {header[0][0]}")
+        matrix = _ptx_matrix(header[6:10])
+        block = lines[k + _PTX_HEADER_LINES:k + _PTX_HEADER_LINES + count]
+        if len(block) < count:
+            raise ParseError(f"truncated PTX: the scan at line {header[0][0]} has {columns} × {grid_rows} = {count} "
+                             f"points but {len(block)} rows follow", where=f"line {header[0][0]}")
+        rows += block
+        transforms.append(matrix)
+        sizes.append(count)
+        k += _PTX_HEADER_LINES + count
+    table = _leica_table(rows, "PTX")
+    scan = np.repeat(np.arange(len(sizes), dtype=np.uint16), sizes)
+    # the scan's own frame, then the common one; 0 0 0 marks a grid cell the scanner did not see
+    present = np.any(table[:, :3] != 0, axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for index, matrix in enumerate(transforms):
+            mine = scan == index
+            table[mine, :3] = table[mine, :3] @ matrix[:3, :3] + matrix[3, :3]
+    table, scan = table[present], scan[present]
+    line_numbers = np.array([number for number, _ in rows])[present]
+    return _as_points(table[:, :3]), _leica_properties(table, scan), lambda i: f"line {line_numbers[i]}"
+
+
+def _ptx_matrix(lines: list[tuple[int, str]]) -> np.ndarray:
+    matrix = []
+    for number, content in lines:
+        fields = content.split()
+        if len(fields) != 4 or not all(_is_number(f) for f in fields):
+            raise ParseError(f"expected a row of the PTX scan's 4×4 matrix (4 numbers), found "
+                             f"{content.strip()[:60]!r}", where=f"line {number}")
+        matrix.append([float(f) for f in fields])
+    return np.array(matrix)
+
+
 # --------------------------------------------------------------------------- E57
 
 # ASTM E2807's file signature, the first 8 bytes of every E57 file.
@@ -1128,4 +1268,6 @@ _READERS = {
     "las": _read_las,
     "laz": _read_las,
     "e57": _read_e57,
+    "pts": _read_pts,
+    "ptx": _read_ptx,
 }

@@ -227,6 +227,8 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client, tmp
     scan.x, scan.y, scan.z = pts.T
     las = io.BytesIO()
     scan.write(las)
+    rows = "\n".join(" ".join(repr(float(v)) for v in p) + " 0.5" for p in pts)
+    ptx_head = "\n".join(["200", "3", "0 0 0", "1 0 0", "0 1 0", "0 0 1", "1 0 0 0", "0 1 0 0", "0 0 1 0", "0 0 0 1"])
     off = ("OFF\n600 0 0\n" + "\n".join(" ".join(repr(float(v)) for v in p) for p in pts)).encode()
     bodies = [
         ("application/x-ply", live.ply_bytes(pts), "ply"),
@@ -237,6 +239,8 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client, tmp
         ("text/plain", mesh.export(file_type="obj", digits=12).encode(), "obj"),  # sniffed
         ("application/octet-stream", mesh.export(file_type="stl_ascii").encode(), "stl"),  # sniffed
         ("application/octet-stream", _e57_of(pts, tmp_path), "e57"),  # sniffed
+        ("text/plain", f"600\n{rows}\n".encode(), "pts"),  # sniffed by its count line
+        ("text/plain", f"{ptx_head}\n{rows}\n".encode(), "ptx"),  # by its two count lines
     ]
     # one cloud, so one id; the view describes the cloud as first uploaded (PLY), so the reader shows in the id:
     # a wrong one would refuse the body or read other points

@@ -113,11 +113,11 @@ def test_bad_job_body(client):
 def test_unsupported_format_is_415(client, dumbbell):
     data, _ = dumbbell
     problem(
-        client.post("/v1/clouds?format=ptx", content=data, headers={"Content-Type": "application/octet-stream"}),
+        client.post("/v1/clouds?format=vtk", content=data, headers={"Content-Type": "application/octet-stream"}),
         415,
         "unsupported_format",
     )
-    problem(client.post("/v1/clouds", files={"file": ("scan.ptx", data)}), 415, "unsupported_format")
+    problem(client.post("/v1/clouds", files={"file": ("scan.vtk", data)}), 415, "unsupported_format")
     problem(
         client.post("/v1/clouds", content=b"\x89PNG\r\n\x1a\n" + bytes(100), headers={"Content-Type": "image/png"}), 415
     )

@@ -258,8 +258,8 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
        "unsupported_media_type", r"image/png")
     up("Content-Type application/json for a cloud", g, raw(b'{"points": []}', "application/json"), 415,
        "unsupported_media_type", r"application/json")
-    up("?format=ptx", g, raw(dumbbell, format="ptx"), 415, "unsupported_format", r"unsupported format 'ptx'")
-    up("filename scan.ptx", g, upload("scan.ptx", dumbbell), 415, "unsupported_format", r"PTX")
+    up("?format=vtk", g, raw(dumbbell, format="vtk"), 415, "unsupported_format", r"unsupported format 'vtk'")
+    up("filename scan.vtk", g, upload("scan.vtk", dumbbell), 415, "unsupported_format", r"VTK")
     bomb = gzip.compress(b"0 0 0\n" * (64 * 1024 * 1024 // 6), 9)  # 64 MiB of text in ~0.1 MiB
     up("gzip body with Content-Encoding: gzip (decompression bomb)", g,
        {"content": bomb, "headers": {"Content-Type": "text/plain", "Content-Encoding": "gzip"},
@@ -298,7 +298,7 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
        r"larger than the limit of 2097152")
 
     # ------------------------------------------------------------------ mesh and scanner formats
-    g = "OBJ, STL, PCD, LAS/LAZ, E57"
+    g = "OBJ, STL, PCD, LAS/LAZ, E57, PTS/PTX"
     up("PCD announcing 10^12 points", g, upload("h.pcd", pcd(good[:3], count=10**12)), 413, "limit_exceeded",
        r"announces 1000000000000 points")
     up("PCD binary, truncated", g, upload("t.pcd", pcd(good)[:-100]), 400, "parse_error",
@@ -328,6 +328,16 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     up("E57 with a flipped byte", g, upload("f.e57", bytes(flipped)), 400, "parse_error", r"checksum mismatch")
     up("LAZ cut in half", g, upload("h.laz", laz_good[: len(laz_good) // 2]), 400, "parse_error",
        r"could not decode the LAZ")
+    pts_rows = xyz(good).decode().splitlines()
+    up("PTS block announcing more points than follow", g,
+       upload("b.pts", "\n".join(["301", *pts_rows]).encode()), 400, "parse_error",
+       r"truncated PTS: the block at line 1 announces 301 points but 300 rows follow")
+    up("PTS announcing 10^12 points", g, upload("h.pts", "\n".join(["1000000000000", *pts_rows]).encode()), 413,
+       "limit_exceeded", r"announces 1000000000000 points")
+    ptx_head = ["10", "30", "0 0 0", "1 0 0", "0 1 0", "0 0 1", "1 0 0 0", "0 1 0", "0 0 1 0", "0 0 0 1"]
+    up("PTX with a matrix row of 3 numbers", g,
+       upload("m.ptx", "\n".join(ptx_head + [f"{row} 0.5" for row in pts_rows]).encode()), 400, "parse_error",
+       r"4×4 matrix \(4 numbers\), found '0 1 0'")
     up("binary STL, header announcing more triangles", g, upload("p.stl", stl_binary(good, triangles=101)), 400,
        "parse_error", r"announces 101 triangles \(5134 bytes\) but the file has 5084 bytes")
     up("ASCII STL, a facet with two vertices", g,

@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -188,8 +189,16 @@ def _las(pts, compressed: bool) -> bytes:
 
 
 def _e57(pts) -> bytes:
+    return _e57_of_bytes(np.ascontiguousarray(pts, dtype=np.float64).tobytes())
+
+
+@functools.lru_cache(maxsize=512)
+def _e57_of_bytes(raw: bytes) -> bytes:
+    """One E57 per cloud: pye57 writes a fresh GUID and time into every file, and Hypothesis needs
+    the same bytes each time it replays an example."""
     import pye57
 
+    pts = np.frombuffer(raw, dtype=np.float64).reshape(-1, 3)
     with tempfile.TemporaryDirectory() as folder:
         writer = pye57.E57(f"{folder}/fuzz.e57", mode="w")
         if len(pts):  # pye57 cannot write an empty scan; no scan at all is a valid E57 of no points
@@ -202,7 +211,8 @@ def _e57(pts) -> bytes:
 def valid_files(draw):
     pts = draw(clouds())
     kind = draw(st.sampled_from(["ply-ascii", "ply-le", "ply-be", "xyz", "csv", "off", "npy", "npy-structured",
-                                 "obj", "stl", "stl-ascii", "pcd-ascii", "pcd-binary", "las", "laz", "e57"]))
+                                 "obj", "stl", "stl-ascii", "pcd-ascii", "pcd-binary", "las", "laz", "e57", "pts",
+                                 "ptx"]))
     if kind.startswith("ply"):
         fmt = {"ply-ascii": "ascii", "ply-le": "binary_little_endian", "ply-be": "binary_big_endian"}[kind]
         data, suffix = _ply(pts, fmt, draw(st.booleans()), draw(st.booleans())), ".ply"
@@ -224,6 +234,13 @@ def valid_files(draw):
         data, suffix = _las(pts, kind == "laz"), f".{kind}"
     elif kind == "e57":
         data, suffix = _e57(pts), ".e57"
+    elif kind == "pts":
+        data = (f"{len(pts)}\n" + "".join(f"{x!r} {y!r} {z!r} 0.5 1 2 3\n" for x, y, z in pts.tolist())).encode()
+        suffix = ".pts"
+    elif kind == "ptx":
+        head = f"{len(pts)}\n1\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"
+        data = (head + "".join(f"{x!r} {y!r} {z!r} 0.5\n" for x, y, z in pts.tolist())).encode()
+        suffix = ".ptx"
     else:
         data, suffix = _npy(pts, kind == "npy-structured"), ".npy"
     return data, suffix
@@ -348,7 +365,8 @@ def test_generated_ply_headers(ingest, data, hint):
                       .map(lambda t: t[0] + t[1])),
        hint=st.sampled_from(["suffix", "format", "sniff"]), suffix=st.sampled_from([".ply", ".xyz", ".off", ".npy",
                                                                                    ".csv", ".txt", ".obj", ".stl",
-                                                                                   ".pcd", ".las", ".laz", ".e57"]))
+                                                                                   ".pcd", ".las", ".laz", ".e57",
+                                                                                   ".pts", ".ptx"]))
 def test_random_bytes(ingest, data, hint, suffix):
     ingest(*_hinted(data, suffix, hint))
 

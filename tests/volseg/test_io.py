@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import logging
@@ -503,10 +504,10 @@ def test_npy_errors():
 
 
 def test_unsupported_formats_and_unreadable_paths(tmp_path):
-    with pytest.raises(UnsupportedFormat, match="unsupported format 'ptx'; supported: .*pcd, las, laz, e57"):
-        read_cloud(b"v 0 0 0\n", "ptx")
-    with pytest.raises(UnsupportedFormat, match=r"PTS \(\.pts\) is not supported"):
-        read_cloud(b"3\n0 0 0 1 2 3 4\n", filename="scan.pts")
+    with pytest.raises(UnsupportedFormat, match="unsupported format 'vtk'; supported: .*las, laz, e57, pts, ptx"):
+        read_cloud(b"v 0 0 0\n", "vtk")
+    with pytest.raises(UnsupportedFormat, match=r"glTF \(\.glb\) is not supported"):
+        read_cloud(b"glTF\x02\x00\x00\x00", filename="scan.glb")
     with pytest.raises(UnsupportedFormat, match="compressed"):
         read_cloud(tmp_path / "x.ply.gz")
     # a MEDIT volume mesh (libigl's octopus-low.mesh) used to fail as text columns: "found 2 (line 2)"
@@ -832,7 +833,8 @@ def test_open3d_stl_and_obj_are_read(tmp_path):
         path = tmp_path / f"part.{suffix}"
         assert o3d.io.write_triangle_mesh(str(path), mesh)
         expected = points.astype(np.float32) if suffix == "stl" else points
-        np.testing.assert_allclose(read_cloud(path).points, expected, atol=1e-5 if suffix == "obj" else 0)  # Open3D's OBJ has 6 decimals
+        # Open3D's OBJ has 6 decimals
+        np.testing.assert_allclose(read_cloud(path).points, expected, atol=1e-5 if suffix == "obj" else 0)
 
 
 def test_obj_from_trimesh_gives_v_lines_in_order_and_skips_the_rest():
@@ -843,7 +845,8 @@ def test_obj_from_trimesh_gives_v_lines_in_order_and_skips_the_rest():
         assert cloud.format == "obj"
         np.testing.assert_array_equal(cloud.points, points)
     # OBJ extras: a weight or colours after x y z, groups, materials, comments, CRLF
-    text = "# made by hand\r\nmtllib a.mtl\r\no thing\r\nv 1 2 3 1.0\r\nv 4 5 6 0.5 0.5 0.5\r\nvt 0 1\r\nv 7 8 9.5\r\nf 1 2 3\r\n"
+    text = ("# made by hand\r\nmtllib a.mtl\r\no thing\r\nv 1 2 3 1.0\r\nv 4 5 6 0.5 0.5 0.5\r\nvt 0 1\r\n"
+            "v 7 8 9.5\r\nf 1 2 3\r\n")
     np.testing.assert_array_equal(read_cloud(text.encode()).points, [[1, 2, 3], [4, 5, 6], [7, 8, 9.5]])
 
 
@@ -893,7 +896,8 @@ def test_absurd_pcd_and_las_counts_are_refused_from_the_header_without_allocatin
 def test_pcd_errors_say_what_is_wrong_and_where():
     points = _grid_cloud(20).astype(np.float32)
     binary = _pcd_bytes(points, "binary")
-    with pytest.raises(ParseError, match=r"truncated binary PCD: .* 20 points \(240 bytes\) .*\(room for 16 points\)") as e:
+    truncated = r"truncated binary PCD: .* 20 points \(240 bytes\) .*\(room for 16 points\)"
+    with pytest.raises(ParseError, match=truncated) as e:
         read_cloud(binary[:-40])
     assert e.value.where == "point 16"
     compressed = _pcd_bytes(points, "binary_compressed")
@@ -925,7 +929,8 @@ def test_pcd_errors_say_what_is_wrong_and_where():
 def test_las_errors_say_what_is_wrong():
     points = _cloud(40) * 10
     las, _ = _las_bytes(points, compressed=False)
-    with pytest.raises(ParseError, match=r"truncated LAS: the header announces 40 points .*\(room for 30 points\)") as e:
+    truncated = r"truncated LAS: the header announces 40 points .*\(room for 30 points\)"
+    with pytest.raises(ParseError, match=truncated) as e:
         read_cloud(las[:-10 * 38 + 5])  # 38 bytes a point (format 3's 34 and 4 extra bytes)
     assert e.value.where == "point 30"
     laz, _ = _las_bytes(points, compressed=True)
@@ -1062,25 +1067,148 @@ def test_damaged_e57_files_fail_with_a_reason(tmp_path):
         read_cloud(b"not an e57 file at all", "e57")
 
 
+# rapidlasso's "sample.ptx" (https://rapidlasso.de/matrix-transformation-in-lastools/): a 3 × 3 scan,
+# three cells missing, and the six points that LAStools and CloudCompare give for it (3 decimals)
+RAPIDLASSO_PTX = b"""3
+3
+0.000000 0.000000 0.000000
+1.000000 0.000000 0.000000
+0.000000 1.000000 0.000000
+0.000000 0.000000 1.000000
+-0.955179 0.296021 -0.002106 0.000000
+-0.296023 -0.955180 0.001152 0.000000
+-0.001670 0.001724 0.999997 0.000000
+3.847211 12.235314 -0.425777 1.000000
+1.111111 2.111111 3.111 0.111
+1.222222 2.222222 3.222 0.212
+0 0 0 0
+0 0 0 0
+1.333333 2.333333 3.333 0.312
+1.444444 2.444444 3.444 0.423
+0 0 0 0
+1.555555 2.555555 3.555 0.534
+1.666666 2.666666 3.666 0.678
+"""
+RAPIDLASSO_TRANSFORMED = [[2.156, 10.553, 2.685], [2.017, 10.480, 2.796], [1.877, 10.407, 2.907],
+                          [1.738, 10.334, 3.018], [1.599, 10.261, 3.129], [1.460, 10.188, 3.240]]
+
+
+def test_ptx_sample_gives_the_points_lastools_and_cloudcompare_give():
+    for cloud in (read_cloud(RAPIDLASSO_PTX, filename="sample.ptx"), read_cloud(RAPIDLASSO_PTX)):
+        assert cloud.format == "ptx"
+        np.testing.assert_allclose(cloud.points, RAPIDLASSO_TRANSFORMED, atol=5e-4)
+        np.testing.assert_allclose(cloud.properties["intensity"], [0.111, 0.212, 0.312, 0.423, 0.534, 0.678],
+                                   rtol=1e-6)
+        assert cloud.properties.dtype.names == ("x", "y", "z", "intensity", "scan")
+
+
+def _ptx_scan(points: np.ndarray, matrix: np.ndarray, columns: int, colours: np.ndarray) -> str:
+    head = [str(columns), str(len(points) // columns), "0 0 0", "1 0 0", "0 1 0", "0 0 1"]
+    head += [" ".join(repr(float(v)) for v in row) for row in matrix]
+    rows = [" ".join([repr(float(v)) for v in p] + ["0.5"] + [str(int(c)) for c in rgb])
+            for p, rgb in zip(points, colours)]
+    return "\n".join(head + rows) + "\n"
+
+
+def test_ptx_scans_are_taken_into_the_common_frame_and_missing_cells_dropped():
+    from scipy.spatial.transform import Rotation
+
+    first, second = _cloud(12), _cloud(8)
+    first[[2, 7]] = 0.0  # cells the scanner did not see
+    matrices = []
+    for seed, translation in ((1, [10.0, -5.0, 2.0]), (2, [0.0, 0.0, 0.0])):
+        matrix = np.eye(4)
+        matrix[:3, :3] = Rotation.random(random_state=seed).as_matrix().T  # PTX: row vectors, p' = p R + t
+        matrix[3, :3] = translation
+        matrices.append(matrix)
+    colours = RNG.integers(0, 256, (20, 3))
+    text = _ptx_scan(first, matrices[0], 4, colours[:12]) + _ptx_scan(second, matrices[1], 2, colours[12:])
+    cloud = read_cloud(text.encode())
+    keep = np.ones(12, dtype=bool)
+    keep[[2, 7]] = False
+    expected = np.r_[(np.c_[first, np.ones(12)] @ matrices[0])[keep, :3],
+                     (np.c_[second, np.ones(8)] @ matrices[1])[:, :3]]
+    np.testing.assert_allclose(cloud.points, expected, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(cloud.properties["scan"], [0] * 10 + [1] * 8)
+    np.testing.assert_array_equal(cloud.properties["red"], np.r_[colours[:12][keep, 0], colours[12:, 0]])
+    assert cloud.properties["red"].dtype == np.uint8
+
+
+def test_pts_blocks_with_intensity_and_colours_and_pts_without_a_count():
+    points = _cloud(30)
+    intensity = RNG.integers(-2048, 2048, 30)
+    colours = RNG.integers(0, 256, (30, 3))
+    rows = [" ".join([repr(float(v)) for v in p] + [str(i)] + [str(c) for c in rgb])
+            for p, i, rgb in zip(points, intensity, colours)]
+    text = "\n".join(["20", *rows[:20], "10", *rows[20:]]) + "\n"
+    for cloud in (read_cloud(text.encode(), filename="scan.pts"), read_cloud(text.encode())):
+        assert cloud.format == "pts"
+        np.testing.assert_array_equal(cloud.points, points)
+        assert cloud.properties.dtype.names == ("x", "y", "z", "intensity", "red", "green", "blue")
+        np.testing.assert_array_equal(cloud.properties["intensity"], intensity)
+        np.testing.assert_array_equal(cloud.properties["blue"], colours[:, 2])
+    # ShapeNet's part-segmentation .pts files are rows alone
+    bare = "\n".join(_text_rows(points)).encode()
+    np.testing.assert_array_equal(read_cloud(bare, filename="part.pts").points, points)
+
+
+def test_pts_and_ptx_errors_name_the_line():
+    rows = "\n".join(_text_rows(_cloud(5)))
+    with pytest.raises(ParseError, match="truncated PTS: the block at line 1 announces 6 points but 5 rows") as e:
+        read_cloud(f"6\n{rows}\n".encode(), "pts")
+    assert e.value.where == "line 1"
+    with pytest.raises(LimitExceeded, match="announces 1000000000000 points") as e:
+        read_cloud(f"1000000000000\n{rows}\n".encode(), "pts", max_points=1000)
+    with pytest.raises(ParseError, match="a PTS block's point count") as e:
+        read_cloud(f"5\n{rows}\n2.5\n0 0 0\n".encode(), "pts")
+    assert e.value.where == "line 7"
+    with pytest.raises(ParseError, match="cannot read 'x' as a number") as e:
+        read_cloud(b"3\n0 0 0\n1 x 1\n0 1 0\n", "pts")
+    assert e.value.where == "line 3"
+    with pytest.raises(ParseError, match="3, 4, 6 or 7 values, found 5"):
+        read_cloud(b"2\n0 0 0 1 2\n1 1 1 1 2\n", "pts")
+    lines = RAPIDLASSO_PTX.decode().splitlines()
+    with pytest.raises(ParseError, match=r"the scan at line 1 has 3 × 3 = 9 points but 8 rows follow"):
+        read_cloud("\n".join(lines[:-1]).encode(), "ptx")
+    with pytest.raises(ParseError, match="4×4 matrix") as e:
+        read_cloud("\n".join(lines[:7] + ["-0.296023 -0.955180 0.001152"] + lines[8:]).encode(), "ptx")
+    assert e.value.where == "line 8"
+    with pytest.raises(ParseError, match="a scan header has 10 lines, 4 follow"):
+        read_cloud("\n".join(lines[:4]).encode(), "ptx")
+    with pytest.raises(LimitExceeded, match="announces 1000000000000 points"):
+        read_cloud("\n".join(["1000000", "1000000"] + lines[2:]).encode(), "ptx", max_points=10**6)
+
+
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cut=st.integers(min_value=0, max_value=4000), flips=st.lists(st.tuples(st.integers(0, 4000),
                                                                               st.integers(0, 255)), max_size=4),
        fmt=st.sampled_from(["pcd_ascii", "pcd_binary", "pcd_compressed", "las", "laz", "stl", "stl_ascii", "obj",
-                            "e57"]))
+                            "e57", "pts", "ptx"]))
 def test_damaged_mesh_and_scanner_files_raise_only_volseg_errors(cut, flips, fmt):
     _read_damaged(_damage_original(fmt, _cloud(30)), cut, flips)
 
 
+@functools.lru_cache(maxsize=4)
+def _damage_original_e57(n: int) -> bytes:
+    """One E57 for the damage test: pye57 writes a fresh GUID and time into every file."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as folder:
+        return _e57_bytes(Path(folder), [_e57_scan(n)], [None])
+
+
 def _damage_original(fmt: str, points: np.ndarray) -> bytes:
     if fmt.startswith("pcd_"):
-        return _pcd_bytes(np.round(points * 16).astype(np.float32) / 16, fmt[4:].replace("compressed", "binary_compressed"),
+        encoding = fmt[4:].replace("compressed", "binary_compressed")
+        return _pcd_bytes(np.round(points * 16).astype(np.float32) / 16, encoding,
                           np.arange(points.shape[0], dtype=np.uint16))
     if fmt in ("las", "laz"):
         return _las_bytes(points * 10, compressed=fmt == "laz")[0]
+    if fmt == "pts":
+        return ("\n".join([str(points.shape[0]), *(f"{row} 7 1 2 3" for row in _text_rows(points))]) + "\n").encode()
+    if fmt == "ptx":
+        return _ptx_scan(points, np.eye(4), 5, np.zeros((points.shape[0], 3))).encode()
     if fmt == "e57":
-        import tempfile
-        from pathlib import Path
-
-        with tempfile.TemporaryDirectory() as folder:
-            return _e57_bytes(Path(folder), [_e57_scan(points.shape[0])], [None])
+        return _damage_original_e57(points.shape[0])
     return _export(_mesh_of(points), fmt)
