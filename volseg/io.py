@@ -106,12 +106,15 @@ class PointCloud:
 
 
 def cloud_id(points: np.ndarray) -> str:
-    """SHA-256 hex digest of the coordinates as little-endian float64.
+    """SHA-256 hex digest of the coordinates as little-endian float64, -0.0 counted as 0.0.
 
     The same cloud read from another format (or another float width that converts
-    to the same doubles) has the same id.
+    to the same doubles) has the same id.  Adding 0.0 turns -0.0 into 0.0 and leaves
+    every other double as it is: a text file's "-0" and a LAS file's scaled zero are
+    the same coordinate, and the ids of clouds without a negative zero do not change.
     """
-    return hashlib.sha256(np.ascontiguousarray(points, dtype="<f8").tobytes()).hexdigest()
+    coordinates = np.ascontiguousarray(points, dtype="<f8") + 0.0
+    return hashlib.sha256(coordinates.astype("<f8", copy=False).tobytes()).hexdigest()
 
 
 def read_cloud(

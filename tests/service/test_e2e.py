@@ -219,7 +219,7 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client, tmp
 
     from volseg.shapes import dumbbell
 
-    pts = np.round(dumbbell(600, seed=12) * 64) / 64 + 0.0  # exact in float32 and in a LAS of scale 1/64; no -0.0
+    pts = np.round(dumbbell(600, seed=12) * 64) / 64  # exact in float32 and in a LAS of scale 1/64
     mesh = trimesh.Trimesh(vertices=pts, faces=np.arange(600).reshape(-1, 3), process=False)
     header = laspy.LasHeader(point_format=0, version="1.2")
     header.scales, header.offsets = np.full(3, 1 / 64), np.zeros(3)

@@ -256,6 +256,17 @@ def test_same_cloud_in_four_formats_has_one_id():
     assert cloud_id(points.astype(">f8")) == ids["xyz"]  # byte order of the array does not matter
 
 
+def test_negative_zero_is_the_same_coordinate_as_zero():
+    """A text file's "-0.0" and a LAS file's scaled zero are one cloud (one id, one cache)."""
+    points = _cloud(10)
+    points[[1, 4], [0, 2]] = 0.0
+    text = "\n".join(" ".join("-0.0" if v == 0 else repr(float(v)) for v in row) for row in points).encode()
+    negative = read_cloud(text, "xyz").points
+    assert np.signbit(negative[[1, 4], [0, 2]]).all()  # the file did hold negative zeros, read as such
+    assert cloud_id(negative) == cloud_id(points)
+    assert cloud_id(points) == hashlib.sha256(points.astype("<f8").tobytes()).hexdigest()  # ids kept
+
+
 def test_explicit_format_overrides_suffix_and_sniffing(tmp_path):
     points = RNG.normal(size=(6, 3))
     path = tmp_path / "cloud.dat"  # unknown suffix: sniffed
