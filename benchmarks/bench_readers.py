@@ -4,9 +4,10 @@
 
 The cloud (N points, an ``intensity`` field where the format has one) is written by the
 libraries that own the formats — plyfile, numpy, trimesh (OBJ, STL: N/3 triangles, so every
-vertex once), pypcd4, laspy, pye57; PTS and PTX by numpy's savetxt — and read back with :func:`volseg.io.read_cloud` as the upload
-path does; the table gives the file size and the fastest of ``--repeat`` reads.  LAZ includes
-starting its decoder's child process, and so does E57 (see ``volseg/_decoder_child.py``).
+vertex once), pypcd4, laspy, pye57; PTS and PTX by numpy's savetxt — and read back with
+:func:`volseg.io.read_cloud` as the upload path does; the table gives the file size and the
+fastest of ``--repeat`` reads.  LAZ and E57 include starting their decoder's child process
+(see ``volseg/_decoder_child.py``).
 """
 
 from __future__ import annotations
