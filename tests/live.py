@@ -232,6 +232,30 @@ def ply_bytes(points: np.ndarray, binary: bool = True) -> bytes:
     return out.getvalue()
 
 
+def e57_bytes(scans: list[dict], poses: list[tuple | None] | None = None) -> bytes:
+    """An E57 written by pye57 (libE57Format): one scan per dict of its fields (``cartesianX`` ...),
+    each with a pose ``(rotation quaternion w x y z, translation)`` or None; no scans for no points."""
+    import tempfile
+
+    import pye57
+
+    with tempfile.TemporaryDirectory() as folder:  # libE57Format writes only to a path
+        path = Path(folder) / "scans.e57"
+        writer = pye57.E57(str(path), mode="w")
+        for scan, pose in zip(scans, poses or [None] * len(scans)):
+            rotation, translation = pose or (None, None)
+            writer.write_scan_raw(scan, rotation=rotation, translation=translation)
+        writer.close()
+        return path.read_bytes()
+
+
+def e57_of_points(points: np.ndarray) -> bytes:
+    """One scan of x, y, z (pye57 cannot write an empty scan: no points, no scan)."""
+    points = np.atleast_2d(points)
+    scans = [{"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2]}]
+    return e57_bytes(scans if len(points) else [])
+
+
 def dumbbell_ply(n: int = 2000, seed: int = 0, binary: bool = True) -> tuple[bytes, np.ndarray]:
     """A dumbbell (two balls on the x axis) as PLY bytes, and its points."""
     from volseg.shapes import dumbbell

@@ -62,9 +62,9 @@ _UNSUPPORTED_SUFFIXES = {
 _NUMPY_MAGIC = b"\x93NUMPY"
 # Geomview's OFF keyword: [ST][C][N][4][n]OFF.
 _OFF_KEYWORD = re.compile(r"^(ST)?(C)?(N)?(4)?(n)?OFF$")
-# plyfile reads the header one character at a time; a PLY header longer than this is
-# not a PLY file we want, and the bound keeps a header-less blob from being scanned.
-_MAX_PLY_HEADER_BYTES = 1 << 20
+# plyfile reads the header one character at a time; a PLY (or PCD) header longer than this
+# is not a file we want, and the bound keeps a header-less blob from being scanned.
+_MAX_HEADER_BYTES = 1 << 20
 _SNIFF_BYTES = 4096
 # Statements an OBJ file starts with (vertices, groups, materials, ...), which no column of numbers does.
 _OBJ_KEYWORDS = frozenset({"v", "vn", "vt", "vp", "f", "l", "p", "o", "g", "s", "mtllib", "usemtl"})
@@ -373,7 +373,7 @@ def _parse_ply_header(data: bytes) -> tuple[plyfile.PlyData, int]:
     if data[:4] not in (b"ply\n", b"ply\r"):
         raise ParseError(f"not a PLY file: it starts with {data[:8]!r}, not 'ply' and a newline",
                          where="header line 1")
-    end = data.find(b"end_header", 0, _MAX_PLY_HEADER_BYTES)
+    end = data.find(b"end_header", 0, _MAX_HEADER_BYTES)
     if end < 0:
         raise ParseError("the PLY header has no 'end_header' line (truncated or not a PLY header)",
                          where="header")
@@ -654,6 +654,14 @@ def _property_names(names: list[str] | None, n_columns: int) -> list[str]:
     return out
 
 
+def _structured(columns: dict[str, np.ndarray], rows: int) -> np.ndarray:
+    """One structured array of ``rows`` rows from named columns, each field of its column's dtype."""
+    out = np.empty(rows, dtype=[(name, values.dtype) for name, values in columns.items()])
+    for name, values in columns.items():
+        out[name] = values
+    return out
+
+
 def _columns_as_properties(table: np.ndarray, names: list[str] | None) -> np.ndarray:
     fields = _property_names(names, table.shape[1])
     properties = np.empty(table.shape[0], dtype=[(name, table.dtype) for name in fields])
@@ -811,29 +819,34 @@ _STL_TRIANGLE = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), (
 _STL_HEADER_BYTES = 84
 
 
+def _stl_triangle_count(data: bytes) -> int | None:
+    """The uint32 after a binary STL's 80-byte header, or None for a file shorter than that."""
+    if len(data) < _STL_HEADER_BYTES:
+        return None
+    return int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+
+
 def _is_binary_stl(data: bytes) -> bool:
     """80-byte header, uint32 triangle count, 50 bytes per triangle: the size says it all."""
-    if len(data) < _STL_HEADER_BYTES:
-        return False
-    count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-    return len(data) == _STL_HEADER_BYTES + count * _STL_TRIANGLE.itemsize
+    count = _stl_triangle_count(data)
+    return count is not None and len(data) == _STL_HEADER_BYTES + count * _STL_TRIANGLE.itemsize
 
 
 def _read_stl(data: bytes, max_points: int | None):
     """The distinct corners of an STL's triangles, in the order they first appear."""
     if _is_binary_stl(data):
-        count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-        triangles = np.frombuffer(data, dtype=_STL_TRIANGLE, count=count, offset=_STL_HEADER_BYTES)
+        triangles = np.frombuffer(data, dtype=_STL_TRIANGLE, count=_stl_triangle_count(data),
+                                  offset=_STL_HEADER_BYTES)
         corners = triangles["corners"].reshape(-1, 3)
         corner_where = lambda k: f"triangle {k // 3}"  # noqa: E731 - tiny closure
     elif data.lstrip()[:5].lower() == b"solid" and b"\x00" not in data[:_SNIFF_BYTES]:
         corners, corner_lines = _stl_ascii_corners(data)
         corner_where = lambda k: f"line {corner_lines[k]}"  # noqa: E731
     else:
-        size = len(data)
-        announced = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0]) if size >= _STL_HEADER_BYTES else None
-        detail = (f"its header announces {announced} triangles ({_STL_HEADER_BYTES + 50 * announced} bytes) "
-                  f"but the file has {size} bytes" if announced is not None else f"the file has only {size} bytes")
+        size, announced = len(data), _stl_triangle_count(data)
+        detail = (f"its header announces {announced} triangles "
+                  f"({_STL_HEADER_BYTES + _STL_TRIANGLE.itemsize * announced} bytes) but the file has {size} bytes"
+                  if announced is not None else f"the file has only {size} bytes")
         raise ParseError(f"not an STL: an ASCII STL starts with 'solid', and as a binary STL {detail} "
                          "(truncated?)", where="header")
     first = _first_appearances(corners)
@@ -850,7 +863,7 @@ def _stl_ascii_corners(data: bytes) -> tuple[np.ndarray, np.ndarray]:
     if len(corner_lines) % 3:
         raise ParseError(f"the ASCII STL has {len(corner_lines)} vertex lines, not three per facet",
                          where=f"line {corner_lines[-1][0]}")
-    contents = [line.split(None, 1)[1] if len(line.split(None, 1)) > 1 else "" for _, line in corner_lines]
+    contents = [(line.split(None, 1) + [""])[1] for _, line in corner_lines]  # what follows "vertex"
     if not contents:
         return np.empty((0, 3)), np.empty(0, dtype=int)
     try:
@@ -929,7 +942,7 @@ def _read_pcd(data: bytes, max_points: int | None):
 def _pcd_header(data: bytes) -> tuple[list[str], int]:
     """The header lines (comments dropped) up to and including DATA, and the offset after them."""
     lines, offset = [], 0
-    while offset < min(len(data), _MAX_PLY_HEADER_BYTES):
+    while offset < min(len(data), _MAX_HEADER_BYTES):
         end = data.find(b"\n", offset)
         end = len(data) if end < 0 else end + 1
         try:
@@ -976,11 +989,8 @@ def _locate_pcd_ascii_error(data: bytes, body_offset: int, dtype: np.dtype, exc:
 
 def _scalar_fields(table: np.ndarray) -> np.ndarray:
     """The fields of one value each (PCD's padding '_' fields and histograms left out)."""
-    names = [n for n in table.dtype.names if table.dtype[n].shape == () and re.fullmatch(r"[A-Za-z_]\w*", n)]
-    out = np.empty(table.shape[0], dtype=[(n, table.dtype[n]) for n in names])
-    for name in names:
-        out[name] = table[name]
-    return out
+    return _structured({n: table[n] for n in table.dtype.names
+                        if table.dtype[n].shape == () and re.fullmatch(r"[A-Za-z_]\w*", n)}, table.shape[0])
 
 
 def _first_line(exc: Exception) -> str:
@@ -1046,16 +1056,14 @@ def _read_las(data: bytes, max_points: int | None):
     count = int(header.point_count)
     _check_count(count, max_points, where="header")
     if header.are_points_compressed:
-        expected = int(header.offset_to_point_data) + count * int(header.point_format.size)
-        data = decode_in_child("laz", data, memory_bytes=4 * expected + 2 * len(data),
+        data = decode_in_child("laz", data, memory_bytes=4 * _las_bytes_needed(header, count) + 2 * len(data),
                                timeout=_CHILD_TIMEOUT_S + count * _CHILD_S_PER_POINT)
         header = _las_header(laspy, data)
         if header.are_points_compressed or int(header.point_count) != count:
             raise ParseError("the decompressed LAZ does not match its header", where="file")
-    needed = int(header.offset_to_point_data) + count * int(header.point_format.size)
+    needed = _las_bytes_needed(header, count)
     if len(data) < needed:
-        record = int(header.point_format.size)
-        room = max(0, len(data) - int(header.offset_to_point_data)) // record
+        room = max(0, len(data) - int(header.offset_to_point_data)) // int(header.point_format.size)
         raise ParseError(f"truncated LAS: the header announces {count} points ({needed} bytes in all) "
                          f"but the file has {len(data)} bytes (room for {room} points)", where=f"point {room}")
     try:
@@ -1071,6 +1079,11 @@ def _read_las(data: bytes, max_points: int | None):
 # (LAZ about 1.5 M points/s, E57 faster) with room to spare.
 _CHILD_TIMEOUT_S = 60.0
 _CHILD_S_PER_POINT = 2e-5
+
+
+def _las_bytes_needed(header, count: int) -> int:
+    """Size of an uncompressed LAS file of ``count`` points: up to the point data, then the records."""
+    return int(header.offset_to_point_data) + count * int(header.point_format.size)
 
 
 def _las_header(laspy, data: bytes):
@@ -1095,10 +1108,7 @@ def _las_dimensions(las, points: np.ndarray) -> np.ndarray:
         while safe in columns:
             safe += "_"
         columns[safe] = values.astype(np.uint8) if values.dtype == bool else values
-    table = np.empty(points.shape[0], dtype=[(name, values.dtype) for name, values in columns.items()])
-    for name, values in columns.items():
-        table[name] = values
-    return table
+    return _structured(columns, points.shape[0])
 
 
 # --------------------------------------------------------------------------- PTS / PTX (Leica)
@@ -1135,17 +1145,14 @@ def _leica_properties(table: np.ndarray, scan: np.ndarray | None = None) -> np.n
     names = _LEICA_COLUMNS[table.shape[1]]
     if not names and scan is None:
         return None
-    fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
+    columns = {"x": table[:, 0], "y": table[:, 1], "z": table[:, 2]}
     for column, name in enumerate(names, start=3):
         values = table[:, column]
         is_byte = name != "intensity" and bool(np.all((values >= 0) & (values <= 255) & (values == np.round(values))))
-        fields.append((name, "u1" if is_byte else "f4"))
-    out = np.empty(table.shape[0], dtype=fields + ([("scan", "u2")] if scan is not None else []))
-    for column, (name, _) in enumerate(fields):
-        out[name] = table[:, column]
+        columns[name] = values.astype(np.uint8 if is_byte else np.float32)
     if scan is not None:
-        out["scan"] = scan
-    return out
+        columns["scan"] = scan.astype(np.uint16)
+    return _structured(columns, table.shape[0])
 
 
 def _read_pts(data: bytes, max_points: int | None):
@@ -1210,10 +1217,10 @@ def _read_ptx(data: bytes, max_points: int | None):
     scan = np.repeat(np.arange(len(sizes), dtype=np.uint16), sizes)
     # the scan's own frame, then the common one; 0 0 0 marks a grid cell the scanner did not see
     present = np.any(table[:, :3] != 0, axis=1)
+    ends = np.cumsum(sizes)
     with np.errstate(invalid="ignore", over="ignore"):
-        for index, matrix in enumerate(transforms):
-            mine = scan == index
-            table[mine, :3] = table[mine, :3] @ matrix[:3, :3] + matrix[3, :3]
+        for matrix, start, end in zip(transforms, ends - sizes, ends):
+            table[start:end, :3] = table[start:end, :3] @ matrix[:3, :3] + matrix[3, :3]
     table, scan = table[present], scan[present]
     line_numbers = np.array([number for number, _ in rows])[present]
     return _as_points(table[:, :3]), _leica_properties(table, scan), lambda i: f"line {line_numbers[i]}"

@@ -203,16 +203,7 @@ def test_labelled_ply_download(client, dumbbell, first_job):
     assert ascii_ply.content.startswith(b"ply\nformat ascii")
 
 
-def _e57_of(points: np.ndarray, folder) -> bytes:
-    import pye57
-
-    writer = pye57.E57(str(folder / "scan.e57"), mode="w")
-    writer.write_scan_raw({"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2]})
-    writer.close()
-    return (folder / "scan.e57").read_bytes()
-
-
-def test_raw_uploads_are_read_by_their_content_type_or_their_content(client, tmp_path):
+def test_raw_uploads_are_read_by_their_content_type_or_their_content(client):
     """Each format as a raw body without a filename: its Content-Type, or sniffing, picks the reader."""
     import laspy
     import trimesh
@@ -238,7 +229,7 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client, tmp
         ("application/vnd.las", las.getvalue(), "las"),
         ("text/plain", mesh.export(file_type="obj", digits=12).encode(), "obj"),  # sniffed
         ("application/octet-stream", mesh.export(file_type="stl_ascii").encode(), "stl"),  # sniffed
-        ("application/octet-stream", _e57_of(pts, tmp_path), "e57"),  # sniffed
+        ("application/octet-stream", live.e57_of_points(pts), "e57"),  # sniffed
         ("text/plain", f"600\n{rows}\n".encode(), "pts"),  # sniffed by its count line
         ("text/plain", f"{ptx_head}\n{rows}\n".encode(), "ptx"),  # by its two count lines
     ]

@@ -118,21 +118,6 @@ def las(points, *, compressed=False) -> bytes:
     return buf.getvalue()
 
 
-def e57(points) -> bytes:
-    import tempfile
-
-    import pye57
-
-    with tempfile.TemporaryDirectory() as folder:
-        path = f"{folder}/scan.e57"
-        writer = pye57.E57(path, mode="w")
-        pts = np.atleast_2d(points)
-        writer.write_scan_raw({"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]})
-        writer.close()
-        with open(path, "rb") as handle:
-            return handle.read()
-
-
 def stl_binary(points, triangles=None) -> bytes:
     """Binary STL of consecutive point triples; ``triangles`` overrides the count in the header."""
     corners = np.ascontiguousarray(np.atleast_2d(points)[: len(points) // 3 * 3], dtype="<f4").reshape(-1, 9)
@@ -320,7 +305,7 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     up("LAZ with a damaged chunk size (the decoder panics)", g,
        upload("c.laz", laz_good[:record + 12] + struct.pack("<I", 1) + laz_good[record + 16:]), 400,
        "parse_error", r"could not decode the LAZ")
-    e57_good = e57(good)
+    e57_good = live.e57_of_points(good)
     up("E57 cut in half", g, upload("h.e57", e57_good[: len(e57_good) // 2]), 400, "parse_error",
        r"could not decode the E57: E57Exception")
     flipped = bytearray(e57_good)

@@ -28,7 +28,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 import types
 from pathlib import Path
@@ -188,23 +187,11 @@ def _las(pts, compressed: bool) -> bytes:
     return buf.getvalue()
 
 
-def _e57(pts) -> bytes:
-    return _e57_of_bytes(np.ascontiguousarray(pts, dtype=np.float64).tobytes())
-
-
 @functools.lru_cache(maxsize=512)
-def _e57_of_bytes(raw: bytes) -> bytes:
-    """One E57 per cloud: pye57 writes a fresh GUID and time into every file, and Hypothesis needs
-    the same bytes each time it replays an example."""
-    import pye57
-
-    pts = np.frombuffer(raw, dtype=np.float64).reshape(-1, 3)
-    with tempfile.TemporaryDirectory() as folder:
-        writer = pye57.E57(f"{folder}/fuzz.e57", mode="w")
-        if len(pts):  # pye57 cannot write an empty scan; no scan at all is a valid E57 of no points
-            writer.write_scan_raw({"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]})
-        writer.close()
-        return Path(f"{folder}/fuzz.e57").read_bytes()
+def _e57(raw: bytes) -> bytes:
+    """One E57 per cloud (its points' bytes): pye57 writes a fresh GUID and time into every file, and
+    Hypothesis needs the same bytes each time it replays an example."""
+    return live.e57_of_points(np.frombuffer(raw, dtype=np.float64).reshape(-1, 3))
 
 
 @st.composite
@@ -233,7 +220,7 @@ def valid_files(draw):
     elif kind in ("las", "laz"):
         data, suffix = _las(pts, kind == "laz"), f".{kind}"
     elif kind == "e57":
-        data, suffix = _e57(pts), ".e57"
+        data, suffix = _e57(np.ascontiguousarray(pts, dtype=np.float64).tobytes()), ".e57"
     elif kind == "pts":
         data = (f"{len(pts)}\n" + "".join(f"{x!r} {y!r} {z!r} 0.5 1 2 3\n" for x, y, z in pts.tolist())).encode()
         suffix = ".pts"

@@ -20,6 +20,7 @@ from volseg.errors import DegenerateInput, InputError, LimitExceeded, ParseError
 from volseg.io import PointCloud, cloud_id, read_cloud
 from volseg.validate import distinct_points, validate_points
 
+import volseg_test_live as live  # noqa: E402  (loaded by tests/conftest.py)
 from volseg_test_shared_data import shared_path
 
 
@@ -1008,18 +1009,6 @@ def test_obj_errors_name_the_line():
     assert e.value.where == "line 3"
 
 
-def _e57_bytes(tmp_path, scans: list[dict], poses: list[tuple | None]) -> bytes:
-    """An E57 written by pye57 (libE57Format): one scan per dict, each with a pose or none."""
-    pye57 = pytest.importorskip("pye57")
-    path = tmp_path / f"scans-{len(list(tmp_path.iterdir()))}.e57"
-    e57 = pye57.E57(str(path), mode="w")
-    for scan, pose in zip(scans, poses):
-        rotation, translation = pose if pose else (None, None)
-        e57.write_scan_raw(scan, rotation=rotation, translation=translation)
-    e57.close()
-    return path.read_bytes()
-
-
 def _e57_scan(n: int, *, invalid_every: int = 0, colours: bool = True) -> dict:
     x, y, z = _cloud(n).T  # exact in float32, as pye57 stores them
     scan = {"cartesianX": x, "cartesianY": y, "cartesianZ": z, "intensity": RNG.random(n).astype(np.float32)}
@@ -1031,7 +1020,7 @@ def _e57_scan(n: int, *, invalid_every: int = 0, colours: bool = True) -> dict:
     return scan
 
 
-def test_e57_scans_come_in_their_common_frame_without_invalid_points(tmp_path):
+def test_e57_scans_come_in_their_common_frame_without_invalid_points():
     from scipy.spatial.transform import Rotation
 
     first, second = _e57_scan(60, invalid_every=7), _e57_scan(40)
@@ -1039,7 +1028,7 @@ def test_e57_scans_come_in_their_common_frame_without_invalid_points(tmp_path):
     quaternion = np.array([np.cos(angle / 2), 0.3, 0.5, np.sin(angle / 2)])  # w, x, y, z as E57 stores it
     quaternion /= np.linalg.norm(quaternion)
     translation = np.array([100.0, -20.0, 3.5])
-    data = _e57_bytes(tmp_path, [first, second], [(quaternion, translation), None])
+    data = live.e57_bytes([first, second], [(quaternion, translation), None])
     for cloud in (read_cloud(data, filename="site.e57"), read_cloud(data)):
         assert cloud.format == "e57"
         keep = first["cartesianInvalidState"] == 0
@@ -1055,8 +1044,8 @@ def test_e57_scans_come_in_their_common_frame_without_invalid_points(tmp_path):
         np.testing.assert_array_equal(props["scan"], np.r_[np.zeros(keep.sum()), np.ones(40)])
 
 
-def test_e57_fields_not_in_every_scan_are_left_out_and_limits_hold(tmp_path):
-    data = _e57_bytes(tmp_path, [_e57_scan(30), _e57_scan(30, colours=False)], [None, None])
+def test_e57_fields_not_in_every_scan_are_left_out_and_limits_hold():
+    data = live.e57_bytes([_e57_scan(30), _e57_scan(30, colours=False)], [None, None])
     cloud = read_cloud(data)
     assert cloud.properties.dtype.names == ("x", "y", "z", "intensity", "scan")
     with pytest.raises(LimitExceeded, match="announces 60 points in 2 scans, more than the limit of 59") as e:
@@ -1065,8 +1054,8 @@ def test_e57_fields_not_in_every_scan_are_left_out_and_limits_hold(tmp_path):
     assert read_cloud(data, max_points=60).n_points == 60
 
 
-def test_damaged_e57_files_fail_with_a_reason(tmp_path):
-    data = _e57_bytes(tmp_path, [_e57_scan(200)], [None])
+def test_damaged_e57_files_fail_with_a_reason():
+    data = live.e57_bytes([_e57_scan(200)], [None])
     with pytest.raises(ParseError, match="could not decode the E57: ") as e:
         read_cloud(data[: len(data) // 2])
     assert len(e.value.message) > len("could not decode the E57: ") + 10
@@ -1202,11 +1191,7 @@ def test_damaged_mesh_and_scanner_files_raise_only_volseg_errors(cut, flips, fmt
 @functools.lru_cache(maxsize=4)
 def _damage_original_e57(n: int) -> bytes:
     """One E57 for the damage test: pye57 writes a fresh GUID and time into every file."""
-    import tempfile
-    from pathlib import Path
-
-    with tempfile.TemporaryDirectory() as folder:
-        return _e57_bytes(Path(folder), [_e57_scan(n)], [None])
+    return live.e57_bytes([_e57_scan(n)])
 
 
 def _damage_original(fmt: str, points: np.ndarray) -> bytes:
