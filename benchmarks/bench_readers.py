@@ -1,13 +1,16 @@
 """How fast is each input format read?  ``read_cloud`` on one cloud written in every format.
 
-    python benchmarks/bench_readers.py [--points 1000000] [--repeat 3] [--formats NAME ...] [--json out.json]
+    python benchmarks/bench_readers.py [--points 1000000] [--repeat 3] [--formats NAME ...] [--mesh auto|vertices]
+                                       [--json out.json]
 
 The cloud (N points, an ``intensity`` field where the format has one) is written by the
 libraries that own the formats — plyfile, numpy, trimesh (OBJ, STL: N/3 triangles, so every
 vertex once), pypcd4, laspy, pye57; PTS and PTX by numpy's savetxt — and read back with
 :func:`volseg.io.read_cloud` as the upload path does; the table gives the file size and the
 fastest of ``--repeat`` reads.  LAZ and E57 include starting their decoder's child process
-(see ``volseg/_decoder_child.py``).
+(see ``volseg/_decoder_child.py``).  With ``--mesh auto`` (the default, as an upload) OBJ and STL
+are read with their faces, which are checked for gaps in the sampling (none here: every vertex is
+on the sphere, 10⁶ of them); ``--mesh vertices`` reads the vertices alone.
 """
 
 from __future__ import annotations
@@ -133,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=1_000_000)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--formats", nargs="+", choices=sorted(WRITERS), default=list(WRITERS))
+    parser.add_argument("--mesh", choices=("auto", "vertices"), default="auto",
+                        help="read_cloud's mesh: 'auto' (the upload path) also reads an OBJ's and an STL's faces")
     parser.add_argument("--json", help="write the rows here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -149,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         times = []
         for _ in range(args.repeat):
             started = time.perf_counter()
-            cloud = read_cloud(data, fmt)
+            cloud = read_cloud(data, fmt, mesh=args.mesh)
             times.append(time.perf_counter() - started)
         best = min(times)
         rows.append({"format": name, "points": cloud.n_points, "megabytes": len(data) / 1e6, "seconds": best,

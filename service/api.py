@@ -200,6 +200,7 @@ def _cloud_view(cloud_id: str, meta: dict) -> dict:
         "format": meta.get("format", "unknown"),
         "filename": meta.get("filename"),
         "properties": list(meta.get("properties", [])),
+        "mesh": meta.get("mesh"),
         "created_at": _iso(meta.get("created_at", 0.0)),
         "links": {"self": f"/v1/clouds/{cloud_id}"},
     }
@@ -209,14 +210,18 @@ def _keys_on(svc: Services) -> bool:
     return bool(svc.settings.api_keys)
 
 
-def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | None, owner: str | None = None) -> dict:
+def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | None, owner: str | None = None,
+                 mesh: str = "auto") -> dict:
     """Parse, validate and store a cloud; returns its description.  (Runs in a thread.)
 
-    With API keys on, ``owner`` is recorded as one of the clients that uploaded it.
+    With API keys on, ``owner`` is recorded as one of the clients that uploaded it.  ``mesh``
+    is :func:`volseg.io.read_cloud`'s: 'auto' adds points on a mesh's faces where its
+    vertices leave gaps, 'vertices' keeps the vertices only.
     """
     from volseg.io import cloud_id, read_cloud
 
-    cloud = read_cloud(data, fmt, filename=filename, max_points=svc.settings.max_points)
+    cloud = read_cloud(data, fmt, filename=filename, max_points=svc.settings.max_points, mesh=mesh,
+                       max_surface_samples=svc.settings.max_surface_samples)
     try:
         from volseg.validate import validate_points
     except ImportError:  # pragma: no cover - the core always has it
@@ -245,6 +250,13 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
             "filename": _safe_name(filename) if filename else None,
             "properties": names,
             "created_at": time.time(),
+            "mesh": {
+                "triangles": cloud.triangles,
+                "surface_samples": cloud.surface_samples,
+                "sample_spacing": cloud.sample_spacing,
+                "gap_share": cloud.surface_gap_share,
+                "faces_unread": cloud.faces_unread,
+            } if cloud.triangles or cloud.faces_unread else None,
         }
         try:
             svc.store.put("clouds", cid, arrays, meta)
@@ -402,6 +414,16 @@ FormatHint = Annotated[
         "(default: from the filename, else the Content-Type, else the content). Another value is a 415.",
     ),
 ]
+MeshMode = Annotated[
+    Literal["auto", "vertices"],
+    Query(
+        description="Of a mesh (PLY with faces, OFF, OBJ, STL): `auto` adds points on its faces where its vertices "
+        "leave the surface unsampled — a CAD export's flat faces and long slivers — after the vertices, so the "
+        "first labels are the file's vertices' (`mesh.surface_samples` in the response counts the rest, and "
+        "`labels.ply` marks them `sampled` = 1); an evenly meshed surface gets none.  `vertices`: the vertices "
+        "only.",
+    ),
+]
 FilenameHint = Annotated[
     str | None,
     Query(
@@ -424,7 +446,8 @@ FilenameHint = Annotated[
     },
     openapi_extra={"requestBody": _UPLOAD_BODY},
 )
-async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, filename: FilenameHint = None):
+async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, filename: FilenameHint = None,
+                       mesh: MeshMode = "auto"):
     _refuse_encoded(request)
     if _media_type(request.headers.get("content-type")) == "multipart/form-data":
         form = await _form(request)
@@ -436,7 +459,7 @@ async def upload_cloud(request: Request, svc: Svc, format: FormatHint = None, fi
         fmt = format
     else:
         data, fmt, name = await _upload_from_request(request, format, filename, "file")
-    view = await run_in_threadpool(ingest_cloud, svc, data, fmt, name, client_of(request).owner)
+    view = await run_in_threadpool(ingest_cloud, svc, data, fmt, name, client_of(request).owner, mesh)
     await run_in_threadpool(list_upload, svc, view["id"], client_of(request).owner)
     return JSONResponse(view, status_code=201, headers={"Location": view["links"]["self"]})
 
@@ -844,7 +867,7 @@ _JOB_BODY = {
     },
     openapi_extra={"requestBody": _JOB_BODY},
 )
-async def submit_job(request: Request, svc: Svc):
+async def submit_job(request: Request, svc: Svc, mesh: MeshMode = "auto"):
     _refuse_encoded(request)
     client = client_of(request)
     media = _media_type(request.headers.get("content-type"))
@@ -859,7 +882,7 @@ async def submit_job(request: Request, svc: Svc):
         finally:
             await form.close()
         spec = _parse_spec_text(spec_field, svc.settings.max_spec_bytes)
-        cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename, client.owner)
+        cloud = await run_in_threadpool(ingest_cloud, svc, data, None, filename, client.owner, mesh)
         cloud_id = cloud["id"]
         await run_in_threadpool(list_upload, svc, cloud_id, client.owner)
     elif media == "application/json" or media.endswith("+json") or media == "":

@@ -20,6 +20,32 @@ class BoundingBox(BaseModel):
     max: list[float] = Field(min_length=3, max_length=3, examples=[[2.0, 1.0, 1.0]])
 
 
+class MeshSampling(BaseModel):
+    """What a mesh's faces added to its vertices."""
+
+    triangles: int = Field(ge=0, description="Faces read, as triangles (polygons fanned).")
+    surface_samples: int = Field(
+        ge=0,
+        description="Points added on the faces where no vertex is within 1.5 sample spacings, when that is at "
+        "least half the surface: the last `surface_samples` of `points`, after the file's vertices (`sampled` "
+        "= 1 in `labels.ply`).",
+    )
+    sample_spacing: float | None = Field(
+        None, description="Spacing of the samples: the vertices' median nearest-neighbour distance, but at most "
+        "sqrt(area / 2000) and at least sqrt(area / VOLSEG_MAX_SURFACE_SAMPLES)."
+    )
+    gap_share: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="Share of the surface farther than 1.5 spacings from every vertex; points are added only "
+        "from 0.5 up (a CAD export: a box 0.98; a scanned or remeshed surface: 0 … 0.4).",
+    )
+    faces_unread: str | None = Field(
+        None, description="Why the faces could not be read (the cloud is then the vertices alone)."
+    )
+
+
 class Cloud(BaseModel):
     """An uploaded point cloud."""
 
@@ -51,6 +77,11 @@ class Cloud(BaseModel):
     filename: str | None = Field(None, description="Name of the first upload, if it had one.")
     properties: list[str] = Field(
         default_factory=list, description="Per-point properties kept (PLY vertex properties)."
+    )
+    mesh: MeshSampling | None = Field(
+        None,
+        description="Of a mesh read with `?mesh=auto` (PLY with faces, OFF, OBJ, STL): its faces and the points "
+        "added on them; null for a point cloud or `?mesh=vertices`.",
     )
     created_at: datetime
     links: dict[str, str]

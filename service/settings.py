@@ -87,6 +87,13 @@ class Settings(BaseSettings):
         64 * 1024, ge=256, description="Largest JSON body (job submission) or `spec` form field accepted."
     )
     max_points: int = Field(5_000_000, ge=4, description="Most points a cloud may have (413 above).")
+    max_surface_samples: int = Field(
+        20_000,
+        ge=0,
+        description="Most points added on a mesh's faces where its vertices leave the surface unsampled (a CAD "
+        "export's flat faces and long slivers; `?mesh=auto`, the default for PLY with faces, OFF, OBJ and STL). "
+        "0 = none: a mesh is its vertices.",
+    )
     max_active_jobs_per_client: int = Field(
         20,
         ge=0,

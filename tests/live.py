@@ -264,6 +264,19 @@ def dumbbell_ply(n: int = 2000, seed: int = 0, binary: bool = True) -> tuple[byt
     return ply_bytes(pts, binary), pts
 
 
+def cad_dumbbell_stl() -> tuple[bytes, int]:
+    """A dumbbell as a CAD package exports it: two unit cubes on the x axis (centres ±1.5) joined by a
+    bar, 24 vertices and 36 triangles, as binary STL bytes; and its number of distinct vertices."""
+    import trimesh
+
+    blocks = [trimesh.creation.box(extents=(1.0, 1.0, 1.0)), trimesh.creation.box(extents=(1.0, 1.0, 1.0)),
+              trimesh.creation.box(extents=(2.2, 0.3, 0.3))]
+    blocks[0].apply_translation((-1.5, 0.0, 0.0))
+    blocks[1].apply_translation((1.5, 0.0, 0.0))
+    mesh = trimesh.util.concatenate(blocks)
+    return mesh.export(file_type="stl"), 24
+
+
 def wait_job(client: httpx.Client, job_id: str, timeout: float = 180.0, poll: float = 0.1) -> tuple[dict, list[dict]]:
     """Poll a job until it is terminal; returns the last view and every view seen."""
     seen = []

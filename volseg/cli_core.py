@@ -47,6 +47,23 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 # ----------------------------------------------------------------------------- options
 
 
+def _add_mesh_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mesh", choices=("auto", "vertices"), default="auto",
+                   help="of a mesh (PLY with faces, OFF, OBJ, STL): 'auto' adds points on its faces where its "
+                        "vertices leave the surface unsampled (a CAD export's flat faces), after the vertices "
+                        "('sampled' = 1 in the labelled PLY); 'vertices' reads the vertices only")
+
+
+def _surface_samples_line(cloud) -> str | None:
+    """What the faces of a mesh added, for the summary (None when they added nothing)."""
+    if cloud.faces_unread:
+        return f"faces not read ({cloud.faces_unread}): the cloud is the {cloud.n_points} vertices"
+    if not cloud.surface_samples:
+        return None
+    return (f"{cloud.n_points - cloud.surface_samples} vertices + {cloud.surface_samples} points added on "
+            f"{cloud.triangles} faces where the vertices leave gaps (spacing {cloud.sample_spacing:.3g})")
+
+
 def _add_density_grid_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("density and grid (paper §3.1)")
     d = DensityParams()
@@ -351,7 +368,7 @@ def _run_eigen_stages(a, reporter):
     from .pipeline import compute_density, compute_eigen
 
     t0 = time.perf_counter()
-    cloud = read_cloud(a.input)
+    cloud = read_cloud(a.input, mesh=a.mesh)
     t_read = time.perf_counter() - t0
     dens = compute_density(cloud.points, *_density_params(a), progress=reporter.stage("density"))
     eig = compute_eigen(dens, _eigen_params(a), progress=reporter.stage("eigensolve"))
@@ -384,6 +401,8 @@ def cmd_eigen(a) -> int:
     except VolsegError as exc:
         print(f"volseg eigen: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
         return 2
+    if (line := _surface_samples_line(cloud)) is not None:
+        print(line)
     print(_eigen_summary(dens, eig, t_read))
     return 0
 
@@ -405,7 +424,7 @@ def cmd_segment(a) -> int:
         if a.eigen_dir:
             state = Path(a.eigen_dir) / _STATE
             t0 = time.perf_counter()
-            cloud = read_cloud(a.input)
+            cloud = read_cloud(a.input, mesh=a.mesh)
             t_read = time.perf_counter() - t0
             dens = load_result(state / "density", DensityResult)
             eig = load_result(state / "eigen", EigenResult)
@@ -488,6 +507,8 @@ def cmd_segment(a) -> int:
                      f"median {th['median_diameter']:.3g}{filled})")
     elif th.get("enabled") and th.get("reason"):
         features += f" (no thickness: {th['reason']})"
+    if (line := _surface_samples_line(cloud)) is not None:
+        print(line)
     print(
         f"{len(seg.regions)} regions ({sizes} points) in {coherent} from {features}; {seg.iterations} iterations "
         f"({seg.stop_reason}); seconds: read {t_read:.2f}, density {dens.stats.get('seconds_radii', 0) + dens.stats.get('seconds_density', 0):.2f}, "
@@ -503,6 +524,7 @@ def register(sub) -> None:
                        description="Compute the k smallest eigenpairs of the level-set Laplace–Beltrami operator "
                                    "on Ω = {φ ≥ 1} and write them to OUTDIR.")
     p.add_argument("input", help=_INPUT_HELP)
+    _add_mesh_option(p)
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory")
     p.add_argument("--progress", action="store_true", help="progress lines even when stderr is not a terminal")
     _add_density_grid_options(p)
@@ -512,6 +534,7 @@ def register(sub) -> None:
     p = sub.add_parser("segment", help="segment a point cloud into parts (writes a labelled PLY)", formatter_class=fmt,
                        description="Run density, eigensolve and VPCMS segmentation and write a labelled PLY.")
     p.add_argument("input", help=_INPUT_HELP)
+    _add_mesh_option(p)
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT.ply", help="labelled PLY to write")
     p.add_argument("--labels", default=None, metavar="OUT.npy",
                    help="also write the labels; the suffix picks the format: .npy, .json or .csv")

@@ -60,6 +60,7 @@ from .mesh import TriMesh, read_off_mesh, read_seg, split_into_connected_parts, 
 from .metrics import METRIC_NAMES, MeshMetricsContext, evaluate_pair
 from .cli_core import HelpFormatter, add_conductivity_options, add_segment_options, at_least_one, prepare_outputs, segment_params
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams, eigen_key, grid_key, stage_key
+from .sampling import surface_gap_samples
 
 log = logging.getLogger(__name__)
 
@@ -197,9 +198,14 @@ def rotated_points(points: np.ndarray, seed: int | None) -> np.ndarray:
 def benchmark_points(model: "BenchmarkModel", config: "BenchmarkConfig") -> np.ndarray:
     """The point cloud a benchmark run gives the pipeline for ``model``: its mesh vertices with the noise of
     ``config`` (seed ``config.seed`` + model id), then turned by its rotation (seed ``config.rotation`` +
-    model id) when one is set."""
+    model id) when one is set; with ``config.surface_samples`` the points a mesh upload adds on the faces
+    follow the vertices (the first ``model.mesh.n_vertices`` points are always the vertices)."""
     points = noisy_points(model.mesh.vertices, config.noise, config.seed + int(model.model_id))
-    return rotated_points(points, None if config.rotation is None else config.rotation + int(model.model_id))
+    points = rotated_points(points, None if config.rotation is None else config.rotation + int(model.model_id))
+    if config.surface_samples:
+        samples = surface_gap_samples(points, model.mesh.faces)
+        points = np.concatenate([points, samples.points]) if samples.points.shape[0] else points
+    return points
 
 
 # ----------------------------------------------------------------------------- cache
@@ -313,6 +319,12 @@ class BenchmarkConfig:
     rotation : int or None
         When set, every model is turned by a random rotation before the pipeline (seed
         ``rotation + int(m)``, :func:`rotated_points`); None keeps the models' own pose.
+    surface_samples : bool
+        Add to the vertices the points a mesh upload gets on its faces where its vertices
+        leave gaps (:func:`volseg.sampling.surface_gap_samples`, the service's and the
+        CLI's ``mesh='auto'``), and score the labels of the vertices.  Off by default:
+        the benchmark's protocol is the vertices alone (the paper's Table 1), and with it
+        the method sees the faces.
     inner_unknowns_fallback : bool
         When the eigen stage fails, try again at the same grid with the unknowns of the
         nodes of Ω only (see :func:`_eigen_inner_unknowns`).
@@ -329,6 +341,7 @@ class BenchmarkConfig:
     noise: float = 0.0
     seed: int = 0
     rotation: int | None = None
+    surface_samples: bool = False
     inner_unknowns_fallback: bool = True
     fallback_spacing_factors: tuple = (0.85, 1.2)
 
@@ -346,6 +359,8 @@ class BenchmarkConfig:
             "noise": self.noise,
             "seed": self.seed,
             "rotation": self.rotation,
+            # only when on: the runs made before the option existed read the vertices alone, as the default does
+            **({"surface_samples": True} if self.surface_samples else {}),
             "protocols": list(self.protocols),
             "density": self.density.model_dump(mode="json"),
             "grid": self.grid.model_dump(mode="json"),
@@ -505,11 +520,13 @@ def evaluate_model(
 
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
-    faces_of = {r: face_segmentation(model.mesh, res.labels) for r, res in by_request.items()}
+    n = model.mesh.n_vertices  # the vertices' labels; surface samples, if any, come after them
+    faces_of = {r: face_segmentation(model.mesh, res.labels[:n]) for r, res in by_request.items()}
     record = {
         "model_id": model.model_id,
         "category": model.category,
         "points": int(model.mesh.n_vertices),
+        "surface_samples": int(points.shape[0] - n),
         "faces": int(model.mesh.n_faces),
         "human": counts,
         "eigen": {
@@ -723,10 +740,11 @@ def format_table(rows: Sequence[tuple[str, dict]], categories: dict | None = Non
 
 
 def _variant(config: dict) -> list[str]:
-    """What sets a run apart from a clean one in the models' own pose: its noise and its turn, in words."""
+    """What sets a run apart from a clean one of the vertices in the models' own pose, in words."""
     noise = config.get("noise") or 0.0
     rotation = config.get("rotation")
-    return [f"noise {100 * noise:g} %"] * bool(noise) + [f"rotated (seed {rotation})"] * (rotation is not None)
+    return ([f"noise {100 * noise:g} %"] * bool(noise) + [f"rotated (seed {rotation})"] * (rotation is not None)
+            + ["surface samples"] * bool(config.get("surface_samples")))
 
 
 def _result_rows(result: dict) -> list[tuple[str, dict]]:
@@ -967,10 +985,12 @@ def render_model(
     points = benchmark_points(model, config)
     dens, eig, _ = _stages(points, config, cache)
     seg = segment_eigenfunctions(dens, eig, config.segmentation.model_copy(update={"regions": "auto"}))
-    m = score_point_labels(MeshMetricsContext(model.mesh), model.mesh, seg.labels, model.human)
+    n = model.mesh.n_vertices  # drawn and scored at the vertices (surface samples come after them)
+    m = score_point_labels(MeshMetricsContext(model.mesh), model.mesh, seg.labels[:n], model.human)
     title = (f"PSB {model.model_id} ({model.category}), {config.eigen.method}: K = {len(seg.regions)}, "
              f"1−RI {m['RI_error']:.3f}, Hamming {m['HD']:.3f}")
-    return render_figure(points, seg.labels, eig.point_values, path, title, human=human_point_labels(model))
+    return render_figure(points[:n], seg.labels[:n], eig.point_values[:n], path, title,
+                         human=human_point_labels(model))
 
 
 # ----------------------------------------------------------------------------- command line
@@ -1053,6 +1073,7 @@ def cmd_evaluate(a) -> int:
             noise=a.noise / 100.0,
             seed=a.seed,
             rotation=a.rotate,
+            surface_samples=a.surface_samples,
         )
     except ValueError as exc:
         print(f"volseg evaluate: error: {exc}", file=sys.stderr)
@@ -1127,6 +1148,10 @@ def register(sub) -> None:
     p.add_argument("--rotate", type=int, default=None, metavar="SEED",
                    help="turn every model by a random rotation first (model m: seed SEED + m), to measure what the "
                         "results owe to the models' canonical pose (default: their own pose)")
+    p.add_argument("--surface-samples", action="store_true",
+                   help="add the points a mesh upload gets on its faces where its vertices leave gaps (the "
+                        "service's ?mesh=auto; 4 of the 38 models) and score the vertices' labels: not the "
+                        "benchmark's protocol, which is the vertices alone")
     p.add_argument("--spacing-factor", type=float, default=BENCHMARK_SPACING_FACTOR,
                    help="grid spacing = this × mean point radius (other grids are tried if the eigen stage fails)")
     p.add_argument("--k", type=int, default=BENCHMARK_K, help="eigenpairs, λ0 included")

@@ -11,10 +11,12 @@ Every reader follows the same rules:
 * points come back in input order as a C-contiguous ``(N, 3)`` float64 array.
 
 PLY is parsed with ``plyfile``; only the elements up to and including ``vertex`` are
-read, so faces and other elements (Stanford's ``range_grid``) cost nothing and may
+read for the points, so other elements (Stanford's ``range_grid``) cost nothing and may
 have any layout.  Of a mesh (PLY, OFF, OBJ, STL) the vertices are the points: OBJ's
 ``v`` lines in file order, STL's triangle corners merged into distinct vertices in the
-order they first appear (an STL stores every corner once per triangle).  PCL's PCD
+order they first appear (an STL stores every corner once per triangle); with ``mesh='auto'``
+its faces are read too, and where the vertices leave most of the surface unsampled (a CAD
+export) points on the faces follow the vertices (:mod:`volseg.sampling`).  PCL's PCD
 (ASCII, binary and binary_compressed) is decoded with ``pypcd4`` and LAS/LAZ with
 ``laspy`` (LAZ through its ``lazrs`` backend), each after the header's counts and the
 data's size have been checked here; their scalar fields (PCD) and dimensions (LAS:
@@ -39,9 +41,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import numpy.lib.recfunctions as rfn
 import plyfile
 
 from .errors import DegenerateInput, InputError, LimitExceeded, ParseError, UnsupportedFormat, VolsegError
+from .sampling import DEFAULT_MAX_SURFACE_SAMPLES, fan_triangles, surface_gap_samples
 
 log = logging.getLogger(__name__)
 
@@ -93,12 +97,32 @@ class PointCloud:
         The format that was read (one of :data:`SUPPORTED_FORMATS`).
     source : str or None
         The path or filename the cloud came from, if known.
+    triangles : int
+        Of a mesh (:data:`MESH_FORMATS`) read with ``mesh='auto'``: its faces, as
+        triangles (0 for a point cloud, or with ``mesh='vertices'``).
+    surface_samples : int
+        Points added on the faces where the vertices leave gaps
+        (:func:`volseg.sampling.surface_gap_samples`): the last ``surface_samples``
+        rows of ``points``, after the file's vertices, and ``properties`` then has a
+        ``sampled`` field (1 for them, 0 for the vertices).
+    sample_spacing : float or None
+        The spacing the faces were sampled at (None without faces).
+    surface_gap_share : float or None
+        The share of the surface the vertices leave unsampled (None without faces);
+        points are added only from a half up (:func:`volseg.sampling.surface_gap_samples`).
+    faces_unread : str or None
+        Why a mesh's faces could not be read (the cloud is then its vertices).
     """
 
     points: np.ndarray
     properties: np.ndarray | None
     format: str
     source: str | None = None
+    triangles: int = 0
+    surface_samples: int = 0
+    sample_spacing: float | None = None
+    surface_gap_share: float | None = None
+    faces_unread: str | None = None
 
     @property
     def n_points(self) -> int:
@@ -123,6 +147,8 @@ def read_cloud(
     *,
     filename: str | None = None,
     max_points: int | None = None,
+    mesh: str = "auto",
+    max_surface_samples: int = DEFAULT_MAX_SURFACE_SAMPLES,
 ) -> PointCloud:
     """Read a point cloud from a path or from bytes.
 
@@ -142,6 +168,15 @@ def read_cloud(
         :attr:`PointCloud.source`.
     max_points : int, optional
         Refuse (``LimitExceeded``) a cloud with more points, before reading it.
+    mesh : {'auto', 'vertices'}
+        Of a mesh (PLY with faces, OFF, OBJ, STL) 'vertices' reads the vertices
+        only; 'auto' (the default) also reads its faces and adds points on them where
+        the vertices leave the surface unsampled (a CAD export's flat faces and long
+        slivers, :func:`volseg.sampling.surface_gap_samples`).  An evenly meshed
+        surface gets none, and its cloud is its vertices either way.  Faces that cannot
+        be read leave the cloud its vertices (``faces_unread`` says why).
+    max_surface_samples : int
+        Most points added to one mesh (and never more than ``max_points`` allows).
 
     Returns
     -------
@@ -160,6 +195,8 @@ def read_cloud(
     DegenerateInput
         A well-formed file with no points.
     """
+    if mesh not in MESH_MODES:
+        raise InputError(f"mesh must be one of {', '.join(MESH_MODES)}, not {mesh!r}", where="mesh")
     if format is None:
         # Refuse e.g. a .las path before reading what may be a large file.
         _refuse_unsupported_suffix(filename or (fspath(source) if isinstance(source, (str, PathLike)) else None))
@@ -185,7 +222,20 @@ def read_cloud(
         raise DegenerateInput(f"the {fmt.upper()} input contains no points", where="file")
     _check_finite(points, row_where)
     log.debug("read %d points from %s (%s)", points.shape[0], name or "<bytes>", fmt)
-    return PointCloud(points=points, properties=properties, format=fmt, source=name)
+    cloud = PointCloud(points=points, properties=properties, format=fmt, source=name)
+    if mesh == "auto" and fmt in _FACE_READERS:
+        # The vertices were read: damaged faces cost the samples, not the upload.
+        try:
+            cloud = _with_surface_samples(cloud, data, max_points, max_surface_samples)
+        except VolsegError as exc:
+            cloud.faces_unread = exc.message + (f" ({exc.where})" if exc.where else "")
+        except MemoryError:
+            cloud.faces_unread = "not enough memory to read the faces"
+        except Exception as exc:  # no library exception escapes, and the vertices stand on their own
+            cloud.faces_unread = f"could not read the faces: {_first_line(exc)}"
+        if cloud.faces_unread:
+            log.warning("the faces of %s were not read: %s", name or "<bytes>", cloud.faces_unread)
+    return cloud
 
 
 # --------------------------------------------------------------------------- source & format
@@ -674,6 +724,25 @@ def _columns_as_properties(table: np.ndarray, names: list[str] | None) -> np.nda
 
 
 def _read_off(data: bytes, max_points: int | None):
+    counts_line, n_vertices, _, rest = _off_layout(data)
+    _check_count(n_vertices, max_points, where=f"line {counts_line}")
+    if len(rest) < n_vertices:
+        raise ParseError(f"truncated OFF: the header announces {n_vertices} vertices but only {len(rest)} "
+                         "vertex lines follow", where=f"line {counts_line}")
+    vertex_lines = rest[:n_vertices]
+    contents = [c for _, c in vertex_lines]
+    if not contents:  # "0 0 0": nothing for loadtxt to read (it would only warn); refused below as no points
+        return _as_points(np.empty((0, 3))), None, lambda i: f"line {counts_line}"
+    try:
+        table = np.loadtxt(contents, dtype=np.float64, usecols=(0, 1, 2), comments=None, ndmin=2)
+    except ValueError as exc:
+        raise _locate_vertex_error(vertex_lines, exc, "OFF") from exc
+    line_numbers = np.array([n for n, _ in vertex_lines])
+    return _as_points(table), None, lambda i: f"line {line_numbers[i]}"
+
+
+def _off_layout(data: bytes) -> tuple[int, int, int, list[tuple[int, str]]]:
+    """(line of the counts, nV, nF, the significant lines after the counts) of an OFF file."""
     lines = _significant_lines(_decode_text(data))
     if not lines:
         raise ParseError("no data lines in the OFF file", where="file")
@@ -695,24 +764,7 @@ def _read_off(data: bytes, max_points: int | None):
     else:
         raise ParseError("the OFF file ends after its keyword (no counts line)", where=f"line {number}")
     n_vertices, n_faces = _off_counts(counts_tokens, counts_line)
-    _check_count(n_vertices, max_points, where=f"line {counts_line}")
-    if len(rest) < n_vertices:
-        raise ParseError(f"truncated OFF: the header announces {n_vertices} vertices but only {len(rest)} "
-                         "vertex lines follow", where=f"line {counts_line}")
-    vertex_lines = rest[:n_vertices]
-    if len(rest) - n_vertices < n_faces:
-        # Faces are not used; a short face list is worth a warning, not a refusal.
-        log.warning("OFF announces %d faces but has only %d face lines; faces are ignored anyway",
-                    n_faces, len(rest) - n_vertices)
-    contents = [c for _, c in vertex_lines]
-    if not contents:  # "0 0 0": nothing for loadtxt to read (it would only warn); refused below as no points
-        return _as_points(np.empty((0, 3))), None, lambda i: f"line {counts_line}"
-    try:
-        table = np.loadtxt(contents, dtype=np.float64, usecols=(0, 1, 2), comments=None, ndmin=2)
-    except ValueError as exc:
-        raise _locate_vertex_error(vertex_lines, exc, "OFF") from exc
-    line_numbers = np.array([n for n, _ in vertex_lines])
-    return _as_points(table), None, lambda i: f"line {line_numbers[i]}"
+    return counts_line, n_vertices, n_faces, rest
 
 
 def _off_counts(tokens: list[str], line: int) -> tuple[int, int]:
@@ -834,25 +886,28 @@ def _is_binary_stl(data: bytes) -> bool:
 
 def _read_stl(data: bytes, max_points: int | None):
     """The distinct corners of an STL's triangles, in the order they first appear."""
-    if _is_binary_stl(data):
-        triangles = np.frombuffer(data, dtype=_STL_TRIANGLE, count=_stl_triangle_count(data),
-                                  offset=_STL_HEADER_BYTES)
-        corners = triangles["corners"].reshape(-1, 3)
-        corner_where = lambda k: f"triangle {k // 3}"  # noqa: E731 - tiny closure
-    elif data.lstrip()[:5].lower() == b"solid" and b"\x00" not in data[:_SNIFF_BYTES]:
-        corners, corner_lines = _stl_ascii_corners(data)
-        corner_where = lambda k: f"line {corner_lines[k]}"  # noqa: E731
-    else:
-        size, announced = len(data), _stl_triangle_count(data)
-        detail = (f"its header announces {announced} triangles "
-                  f"({_STL_HEADER_BYTES + _STL_TRIANGLE.itemsize * announced} bytes) but the file has {size} bytes"
-                  if announced is not None else f"the file has only {size} bytes")
-        raise ParseError(f"not an STL: an ASCII STL starts with 'solid', and as a binary STL {detail} "
-                         "(truncated?)", where="header")
-    first = _first_appearances(corners)
+    corners, corner_where = _stl_corners(data)
+    first, _ = _first_appearances(corners)
     _check_count(first.size, max_points, where="file")
     points = _as_points(corners[first])
     return points, None, lambda i: corner_where(int(first[i]))
+
+
+def _stl_corners(data: bytes) -> tuple[np.ndarray, RowWhere]:
+    """Every triangle's three corners, (3 F, 3), and where corner k is in the file."""
+    if _is_binary_stl(data):
+        triangles = np.frombuffer(data, dtype=_STL_TRIANGLE, count=_stl_triangle_count(data),
+                                  offset=_STL_HEADER_BYTES)
+        return triangles["corners"].reshape(-1, 3), lambda k: f"triangle {k // 3}"
+    if data.lstrip()[:5].lower() == b"solid" and b"\x00" not in data[:_SNIFF_BYTES]:
+        corners, corner_lines = _stl_ascii_corners(data)
+        return corners, lambda k: f"line {corner_lines[k]}"
+    size, announced = len(data), _stl_triangle_count(data)
+    detail = (f"its header announces {announced} triangles "
+              f"({_STL_HEADER_BYTES + _STL_TRIANGLE.itemsize * announced} bytes) but the file has {size} bytes"
+              if announced is not None else f"the file has only {size} bytes")
+    raise ParseError(f"not an STL: an ASCII STL starts with 'solid', and as a binary STL {detail} "
+                     "(truncated?)", where="header")
 
 
 def _stl_ascii_corners(data: bytes) -> tuple[np.ndarray, np.ndarray]:
@@ -881,15 +936,19 @@ def _stl_ascii_corners(data: bytes) -> tuple[np.ndarray, np.ndarray]:
     return corners, np.array([number for number, _ in corner_lines])
 
 
-def _first_appearances(corners: np.ndarray) -> np.ndarray:
-    """Index of the first corner of every distinct position, in the order of those indices."""
+def _first_appearances(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the first corner of every distinct position, in the order of those indices,
+    and for every corner the position of its point among them."""
     if corners.shape[0] == 0:
-        return np.empty(0, dtype=np.int64)
+        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
     # -0.0 and 0.0 are one position; the bytes of the rows tell the rest apart exactly.
     rows = np.ascontiguousarray(corners + 0.0)
     keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * 3))).ravel()
-    _, first = np.unique(keys, return_index=True)
-    return np.sort(first)
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return first[order], rank[inverse.ravel()]
 
 
 # --------------------------------------------------------------------------- PCD
@@ -1263,6 +1322,162 @@ def _read_e57(data: bytes, max_points: int | None):
     table = np.load(io.BytesIO(table_bytes), allow_pickle=False)
     points = _as_points(np.stack([table["x"], table["y"], table["z"]], axis=1))
     return points, table, lambda i: f"point {i}"
+
+
+# --------------------------------------------------------------------------- mesh faces
+
+
+def _ply_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
+    """Triangles of a PLY's ``face`` element (its first list property), or None without one."""
+    header, _ = _parse_ply_header(data)
+    face = next((e for e in header.elements if e.name == "face"), None)
+    if face is None or face.count == 0:
+        return None
+    lists = [p.name for p in face.properties if isinstance(p, plyfile.PlyListProperty)]
+    if not lists:
+        raise ParseError("the PLY's face element has no list of vertex indices", where="header")
+    name = "vertex_indices" if "vertex_indices" in lists else "vertex_index" if "vertex_index" in lists else lists[0]
+    try:
+        ply = plyfile.PlyData.read(io.BytesIO(data))
+        polygons = ply["face"].data[name]
+    except Exception as exc:  # plyfile's own errors, numpy's on short data
+        raise ParseError(f"cannot read the PLY's faces: {_first_line(exc)}", where="face element") from exc
+    return _checked_faces([np.asarray(p, dtype=np.int64) for p in polygons], n_vertices,
+                          lambda k: f"face {k}")
+
+
+def _off_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
+    """Triangles of an OFF's face lines ``n i1 … in [colour]``; a short face list is read as far as it goes."""
+    _, _, n_faces, rest = _off_layout(data)  # (the header's vertex count is n_vertices: they were read)
+    face_lines = rest[n_vertices:n_vertices + n_faces]
+    if len(face_lines) < n_faces:
+        log.warning("OFF announces %d faces but has only %d face lines; the ones there are used",
+                    n_faces, len(face_lines))
+    polygons = []
+    for number, content in face_lines:
+        fields = content.split()
+        try:
+            corners = int(fields[0])
+            if corners < 0 or len(fields) < corners + 1:
+                raise ValueError
+            polygons.append(np.array([int(f) for f in fields[1:corners + 1]], dtype=np.int64))
+        except (ValueError, IndexError):
+            raise ParseError(f"expected a face 'n i1 ... in', found {content.strip()[:60]!r}",
+                             where=f"line {number}") from None
+    lines = [number for number, _ in face_lines]
+    return _checked_faces(polygons, n_vertices, lambda k: f"line {lines[k]}") if polygons else None
+
+
+def _obj_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
+    """Triangles of an OBJ's ``f`` lines (``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; negative = relative)."""
+    lines_of_file = _significant_lines(_decode_text(data))
+    triangles = _obj_plain_triangles(lines_of_file, n_vertices)
+    if triangles is not None:
+        return triangles if triangles.size else None
+    polygons, lines, seen = [], [], 0
+    for number, content in lines_of_file:
+        words = content.split()
+        if words[0] == "v":
+            seen += 1
+        elif words[0] == "f":
+            try:
+                indices = [int(word.split("/", 1)[0]) for word in words[1:]]
+            except ValueError:
+                raise ParseError(f"expected 'f v1 v2 v3 ...', found {content.strip()[:60]!r}",
+                                 where=f"line {number}") from None
+            if 0 in indices:
+                raise ParseError("OBJ vertex indices start at 1 (or count back from -1); found 0",
+                                 where=f"line {number}")
+            # 1-based; -1 is the last vertex read so far
+            resolved = [i - 1 if i > 0 else seen + i for i in indices]
+            for original, index in zip(indices, resolved):
+                if not 0 <= index < n_vertices:
+                    raise ParseError(f"face {len(polygons)} refers to vertex {original} of {n_vertices} "
+                                     "(OBJ counts from 1, or back from -1 before the face)", where=f"line {number}")
+            polygons.append(np.array(resolved, dtype=np.int64))
+            lines.append(number)
+    return _checked_faces(polygons, n_vertices, lambda k: f"line {lines[k]}") if polygons else None
+
+
+def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
+    """The fast path of :func:`_obj_faces`: every face ``f i j k`` of three positive indices, read at
+    once; None when some face has more corners, slashes or relative indices (the general path)."""
+    faces = [content[1:] for _, content in lines if content[:2] in ("f ", "f\t")]
+    if not faces:
+        return np.empty((0, 3), dtype=np.int64)
+    if any(("/" in f) or ("-" in f) for f in faces):
+        return None
+    try:
+        table = np.loadtxt(faces, dtype=np.int64, comments=None, ndmin=2)
+    except ValueError:
+        return None
+    if table.shape[1] != 3 or table.min() < 1 or table.max() > n_vertices:
+        return None  # the general path says which face is wrong
+    return table - 1
+
+
+def _stl_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
+    corners, _ = _stl_corners(data)
+    _, position = _first_appearances(corners)
+    return position.reshape(-1, 3) if position.size else None
+
+
+def _checked_faces(polygons: list[np.ndarray], n_vertices: int, where: RowWhere) -> np.ndarray:
+    """Polygons fan-triangulated, after every index is checked to name a vertex of the file."""
+    for k, polygon in enumerate(polygons):
+        if polygon.size and (polygon.min() < 0 or polygon.max() >= n_vertices):
+            bad = int(polygon[(polygon < 0) | (polygon >= n_vertices)][0])
+            raise ParseError(f"face {k} refers to vertex {bad}; the file has {n_vertices} vertices "
+                             f"(0 … {n_vertices - 1})", where=where(k))
+    return fan_triangles(polygons)
+
+
+#: Formats that may hold a mesh's faces, and how to read them: (data, n_vertices) -> (F, 3) or None.
+_FACE_READERS = {"ply": _ply_faces, "off": _off_faces, "obj": _obj_faces, "stl": _stl_faces}
+#: ``read_cloud``'s ``mesh``: 'auto' adds points on the faces where the vertices leave gaps, 'vertices' does not.
+MESH_MODES = ("auto", "vertices")
+MESH_FORMATS = tuple(_FACE_READERS)
+
+
+def _with_surface_samples(cloud: PointCloud, data: bytes, max_points: int | None,
+                          max_samples: int) -> PointCloud:
+    """The cloud with points added on its mesh's faces where its vertices leave gaps."""
+    n = cloud.n_points
+    faces = _FACE_READERS[cloud.format](data, n)
+    if faces is None or faces.shape[0] == 0:
+        return cloud
+    budget = max_samples if max_points is None else min(max_samples, max_points - n)
+    samples = surface_gap_samples(cloud.points, faces, max_samples=budget)
+    added = samples.points.shape[0]
+    if added:
+        properties = _sample_properties(cloud.properties, n, samples.points, samples.nearest_vertex)
+        cloud.points = _as_points(np.concatenate([cloud.points, samples.points]))
+        cloud.properties = properties
+    cloud.triangles, cloud.surface_samples = int(faces.shape[0]), int(added)
+    cloud.sample_spacing, cloud.surface_gap_share = samples.spacing, samples.gap_share
+    if not added:
+        return cloud
+    log.info("added %d surface samples to the %d vertices of %s (spacing %.4g, %d triangles)",
+             cloud.surface_samples, n, cloud.source or "<bytes>", samples.spacing, cloud.triangles)
+    return cloud
+
+
+def _sample_properties(properties: np.ndarray | None, n_vertices: int, points: np.ndarray,
+                       nearest: np.ndarray) -> np.ndarray:
+    """The vertices' properties and the samples' (the nearest corner's of their triangle, at their own x, y, z),
+    with a ``sampled`` field: 0 for the file's vertices, 1 for the added points."""
+    flag = np.concatenate([np.zeros(n_vertices, dtype=np.uint8), np.ones(points.shape[0], dtype=np.uint8)])
+    if properties is None or properties.dtype.names is None:
+        return _structured({"sampled": flag}, flag.size)
+    added = properties[nearest].copy()
+    for axis, column in zip("xyz", points.T):
+        if axis in properties.dtype.names:
+            added[axis] = column
+    table = np.concatenate([properties, added])
+    name = "sampled"
+    while name in table.dtype.names:
+        name += "_"
+    return rfn.append_fields(table, name, flag, usemask=False)
 
 
 _READERS = {

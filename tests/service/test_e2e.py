@@ -276,6 +276,40 @@ def test_a_laz_scan_is_segmented_and_keeps_its_dimensions_in_the_labelled_ply(cl
     assert live.matched_agreement(v["label"], (pts[:, 0] > 512_000.0).astype(int)) > 0.95
 
 
+def test_a_cad_stl_is_segmented_on_its_faces_not_its_corners(client):
+    """A CAD export's vertices are its corners: the service adds points on the faces (after the
+    vertices, marked in the labelled PLY) and splits the dumbbell at its bar; with ?mesh=vertices the
+    cloud is the 24 corners."""
+    data, corners = live.cad_dumbbell_stl()
+    r = client.post("/v1/clouds", files={"file": ("bracket.stl", data, "model/stl")})
+    assert r.status_code == 201, r.text
+    cloud = r.json()
+    mesh = cloud["mesh"]
+    assert mesh["triangles"] == 36 and mesh["faces_unread"] is None and mesh["gap_share"] > 0.9
+    assert cloud["points"] == corners + mesh["surface_samples"] and mesh["surface_samples"] > 1500
+    assert "sampled" in cloud["properties"]
+    assert client.get(f"/v1/clouds/{cloud['id']}").json()["mesh"] == mesh
+    r = client.post("/v1/jobs", json={"cloud_id": cloud["id"], "spec": live.SMALL_SPEC})
+    assert r.status_code == 202, r.text
+    job, _ = live.wait_job(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    labels = np.asarray(client.get(f"/v1/jobs/{job['id']}/labels").json()["labels"])
+    v = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/labels.ply").content))["vertex"].data
+    assert len(labels) == len(v) == cloud["points"]
+    np.testing.assert_array_equal(v["label"], labels)
+    np.testing.assert_array_equal(v["sampled"], np.repeat([0, 1], [corners, mesh["surface_samples"]]))
+    # two regions, one block each (the bar may go either way), on the corners and on the faces alike
+    blocks = np.abs(v["x"]) >= 1.0
+    assert live.matched_agreement(labels[blocks], (v["x"][blocks] > 0).astype(int)) > 0.99
+    assert live.matched_agreement(labels[:corners][blocks[:corners]], (v["x"][:corners][blocks[:corners]] > 0)) == 1.0
+
+    r = client.post("/v1/clouds?mesh=vertices", files={"file": ("bracket.stl", data, "model/stl")})
+    assert r.status_code == 201, r.text
+    assert r.json()["points"] == corners and r.json()["mesh"] is None and r.json()["id"] != cloud["id"]
+    r = client.post("/v1/clouds?mesh=faces", files={"file": ("bracket.stl", data, "model/stl")})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "mesh"
+
+
 def test_eigenvalues(client, first_job):
     jid = first_job["job"]["id"]
     r = client.get(f"/v1/jobs/{jid}/eigenvalues")

@@ -541,6 +541,25 @@ def test_canvas_fallback_draws_the_labels(request, browser, service, session, sh
         p.close()
 
 
+def test_a_cad_stl_shows_its_vertices_and_the_points_added_on_its_faces(browser, service, client, tmp_path):
+    data, corners = live.cad_dumbbell_stl()
+    path = tmp_path / "bracket.stl"
+    path.write_bytes(data)
+    p = Page(browser, service).open()
+    try:
+        p.page.set_input_files("#file", str(path))
+        p.page.wait_for_selector("#run:not([disabled])")
+        cloud = client.post("/v1/clouds", files={"file": ("bracket.stl", data)}).json()  # the same cloud
+        added = cloud["mesh"]["surface_samples"]
+        assert added > 0
+        assert p.page.inner_text("#cloud-points") == (
+            f"{cloud['points']:,} ({corners:,} vertices + {added:,} added on the faces)")
+        assert p.page.inner_text("#cloud-format") == "stl"
+        assert p.errors == [] and p.foreign() == []
+    finally:
+        p.close()
+
+
 def test_an_unreadable_file_gets_a_clear_message(browser, service, tmp_path):
     bad = tmp_path / "broken.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")

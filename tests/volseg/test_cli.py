@@ -253,3 +253,24 @@ def test_help_shows_each_default_once_and_never_none_or_false():
     assert re.search(rf"--min-region-points MIN_REGION_POINTS .*?\(default: {SegmentationParams().min_region_points}\)",
                      segment)
     assert "--ascii ASCII PLY instead of binary little-endian --progress" in segment  # a flag: no default shown
+
+
+def test_segment_adds_points_on_a_cad_meshs_faces_and_says_so(tmp_path):
+    import trimesh
+
+    tube = trimesh.creation.cylinder(radius=0.2, height=3.0, sections=32)  # two rims of 32 vertices
+    stl = tmp_path / "tube.stl"
+    tube.export(stl)
+    out, plain = tmp_path / "tube.ply", tmp_path / "rims.ply"
+    r = _volseg("segment", str(stl), "-o", str(out), "--regions", "2", "--k", "6")
+    assert r.returncode == 0, r.stderr
+    v = plyfile.PlyData.read(str(out))["vertex"].data
+    added = int(v["sampled"].sum())
+    assert f"66 vertices + {added} points added on 128 faces where the vertices leave gaps" in r.stdout
+    assert len(v) == 66 + added and np.all(v["sampled"][:66] == 0)
+    # the tube split across its length: each half its own label, the rims on either side
+    assert abs(np.mean(v["label"][v["z"] > 0.3] == v["label"][v["z"] > 0.3][0]) - 1) < 0.02
+    assert v["label"][np.argmax(v["z"])] != v["label"][np.argmin(v["z"])]
+    r = _volseg("segment", str(stl), "-o", str(plain), "--regions", "2", "--k", "6", "--mesh", "vertices")
+    assert r.returncode == 0, r.stderr
+    assert "points added" not in r.stdout and len(plyfile.PlyData.read(str(plain))["vertex"].data) == 66

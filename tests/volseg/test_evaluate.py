@@ -1004,3 +1004,32 @@ def test_a_k_the_paper_algorithm_falls_short_of_says_so_and_why(tmp_path, caplog
     assert any("3 of the 4 regions asked for: Algorithm 2 left 1" in w for w in warnings), warnings
     (recursive,) = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, [4])
     assert recursive.stats["regions_found"] == 4 and recursive.stats["regions_short"] is None
+
+
+def test_surface_samples_make_a_bearing_one_solid_and_score_its_vertices(tmp_path):
+    """Bearing 353: CAD rings of vertices joined by long triangles, so Ω of the vertices falls into
+    pieces and their labels into hundreds of segments.  With the points a mesh upload adds on the
+    faces (``--surface-samples``) the shell encloses its solid and the scores of the vertices' labels
+    come near the human ones; the dense meshes are left as they are (Glasses 52: no sample)."""
+    from volseg.cli import main
+    from volseg.evaluate import BenchmarkConfig, StageCache, benchmark_points, evaluate_model, load_models
+
+    psb = shared_path("psb")
+    bearing, glasses = load_models(psb, ["353", "52"])
+    cache = StageCache(tmp_path / "cache")
+    sampled = evaluate_model(bearing, BenchmarkConfig(protocols=("auto",), surface_samples=True), cache)
+    plain = evaluate_model(bearing, BenchmarkConfig(protocols=("auto",)), cache)
+    assert sampled["surface_samples"] > 10 * bearing.mesh.n_vertices and plain["surface_samples"] == 0
+    assert sampled["points"] == plain["points"] == bearing.mesh.n_vertices  # scored at the vertices
+    assert sampled["auto"]["thickness"]["enclosed"] and not plain["auto"]["thickness"]["enclosed"]
+    assert plain["auto"]["segments"] > 300 and sampled["auto"]["segments"] < 100
+    s, p = sampled["auto"]["metrics"], plain["auto"]["metrics"]
+    assert s["RI_error"] < 0.15 < 0.35 < p["RI_error"] and s["HD"] < 0.2 < 0.3 < p["HD"], (s, p)
+    points = benchmark_points(glasses, BenchmarkConfig(surface_samples=True))
+    assert np.array_equal(points, glasses.mesh.vertices)
+    out = tmp_path / "bearing.json"
+    assert main(["evaluate", "--psb", str(psb), "--models", "353", "--protocol", "auto", "--surface-samples",
+                 "--cache-dir", str(tmp_path / "cache"), "-o", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["config"]["surface_samples"] is True
+    assert doc["models"][0]["auto"]["metrics"]["RI_error"] == pytest.approx(s["RI_error"])

@@ -19,6 +19,7 @@ Two kinds of check:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -77,6 +78,18 @@ def _check(label: str, shown: list[str], values: list[float], problems: list[str
             problems.append(f"{label}: the report shows {cell}, the JSON gives {value:.5f}")
 
 
+def _check_differences(what: str, rows: dict, comparison: dict, problems: list[str]) -> None:
+    """The rows "auto" and "by segmentation" of a table of differences "d [low, high]" (GCE and LCE by
+    face count) against :func:`volseg.evaluate.compare_results`."""
+    for label, protocol in [("auto", "auto"), ("by segmentation", "by-segmentation")]:
+        for cell, metric in zip(rows[label], GLANCE_COLUMNS):
+            c = comparison[protocol][metric]
+            shown = re.fullmatch(r"(\S+) \[(\S+), (\S+)\]", cell)
+            assert shown, f"{what}, {label}, {metric}: cannot read {cell!r}"
+            _check(f"{what}, {label}, {metric}", list(shown.groups()), [c["difference"], c["low"], c["high"]],
+                   problems)
+
+
 def _summary(result: dict, protocol: str) -> dict:
     return result["summary"][protocol]["all"]
 
@@ -125,14 +138,7 @@ def test_the_report_quotes_the_committed_figures():
     # volumetric − surface, model by model, with the bootstrap intervals of `volseg evaluate --compare`
     from volseg.evaluate import compare_results
 
-    comparison = compare_results(volumetric, surface)
-    for label, protocol in [("auto", "auto"), ("by segmentation", "by-segmentation")]:
-        for cell, metric in zip(results[label], GLANCE_COLUMNS):
-            c = comparison[protocol][metric]
-            shown = re.fullmatch(r"(\S+) \[(\S+), (\S+)\]", cell)
-            assert shown, f"volumetric − surface, {label}, {metric}: cannot read {cell!r}"
-            _check(f"volumetric − surface, {label}, {metric}", list(shown.groups()),
-                   [c["difference"], c["low"], c["high"]], problems)
+    _check_differences("volumetric − surface", results, compare_results(volumetric, surface), problems)
 
     # the change from clean under noise (face-count GCE and LCE)
     for label, result in [("1 % (seed 0, the committed JSON)", noise1), ("0.5 %", noise05)]:
@@ -172,6 +178,39 @@ def test_the_report_quotes_the_committed_figures():
         a, b = row["auto"], row["by-segmentation"]
         _check(f"ablations, {name}", ablations[label],
                [a[m] for m in GLANCE_COLUMNS] + [a["mean_regions"]] + [b[m] for m in GLANCE_COLUMNS], problems)
+
+    # meshes read with their faces: the averages of both methods, volumetric − surface, the four models
+    samples, surface_samples = _result("volumetric_surface_samples"), _result("surface_surface_samples")
+    section = _section("### Meshes read with their faces (`--surface-samples`)")
+    rows = _rows(section)
+    for label, result, protocol in [
+        ("volseg volumetric, auto, surface samples, mean K {k}", samples, "auto"),
+        ("volseg volumetric, by-segmentation, surface samples", samples, "by-segmentation"),
+        ("volseg surface, auto, surface samples, mean K {k}", surface_samples, "auto"),
+        ("volseg surface, by-segmentation, surface samples", surface_samples, "by-segmentation"),
+    ]:
+        sm = _summary(result, protocol)
+        label = label.format(k=f"{sm.get('mean_regions', 0):.1f}")
+        assert label in rows, f"no row {label!r} in the surface samples section"
+        _check(label, rows[label], [sm[m] for m in MAIN_COLUMNS] + [sm["models"]], problems)
+    _check_differences("surface samples, volumetric − surface", rows, compare_results(samples, surface_samples),
+                       problems)
+    plain = {m["model_id"]: m for m in volumetric["models"]}
+    sampled = [m for m in samples["models"] if m["surface_samples"]]
+    shown_models = [label for label in rows if label and label.split()[-1].isdigit()]
+    assert sorted(label.split()[-1] for label in shown_models) == sorted(m["model_id"] for m in sampled)
+    for m in sampled:
+        cells = rows[f"{m['category']} {m['model_id']}"]
+        counts = f"{m['points']:,} + {m['surface_samples']:,}"
+        if cells[0] != counts:
+            problems.append(f"surface samples, {m['model_id']}: the report shows {cells[0]}, the JSON {counts}")
+        before, after = plain[m["model_id"]]["auto"], m["auto"]
+        for cell, metric in zip(cells[1:6], GLANCE_COLUMNS):
+            _check(f"surface samples, {m['model_id']}, {metric}", cell.split(" → "),
+                   [before["metrics"][metric], after["metrics"][metric]], problems)
+        if cells[6] != f"{before['segments']} → {after['segments']}":
+            problems.append(f"surface samples, {m['model_id']}: segments {cells[6]} shown, "
+                            f"{before['segments']} → {after['segments']} in the JSONs")
 
     assert not problems, "docs/evaluation.md and docs/evaluation/*.json disagree:\n" + "\n".join(problems)
 
@@ -219,8 +258,12 @@ def fresh_runs(tmp_path_factory):
     cache = tmp_path_factory.mktemp("stages")
     config = BenchmarkConfig()
     surface = BenchmarkConfig(eigen=config.eigen.model_copy(update={"method": "surface"}))
-    return {"volumetric": run_benchmark(psb, config, cache_dir=cache, jobs=2),
+    runs = {"volumetric": run_benchmark(psb, config, cache_dir=cache, jobs=2),
             "surface": run_benchmark(psb, surface, cache_dir=cache, jobs=2)}
+    # the clouds a mesh upload gives: only 4 models' points differ, the other 34 reuse their stages
+    for name, base in [("volumetric_surface_samples", config), ("surface_surface_samples", surface)]:
+        runs[name] = run_benchmark(psb, dataclasses.replace(base, surface_samples=True), cache_dir=cache, jobs=2)
+    return runs
 
 
 @pytest.mark.shared_data
@@ -228,6 +271,10 @@ def fresh_runs(tmp_path_factory):
     pytest.param("volumetric", "volseg evaluate --jobs 2 -o docs/evaluation/volumetric.json", id="volumetric"),
     pytest.param("surface", "volseg evaluate --jobs 2 --method surface -o docs/evaluation/surface.json",
                  id="surface"),
+    pytest.param("volumetric_surface_samples", "volseg evaluate --jobs 2 --surface-samples "
+                 "-o docs/evaluation/volumetric_surface_samples.json", id="volumetric-surface-samples"),
+    pytest.param("surface_surface_samples", "volseg evaluate --jobs 2 --surface-samples --method surface "
+                 "-o docs/evaluation/surface_surface_samples.json", id="surface-surface-samples"),
 ])
 def test_the_committed_figures_are_what_the_code_computes(fresh_runs, method, command):
     committed, fresh = _result(method), fresh_runs[method]

@@ -105,17 +105,25 @@ def test_ply_round_trip_keeps_points_and_every_property(text, byte_order):
         np.testing.assert_array_equal(cloud.properties[name], table[name])
 
 
-def test_ply_mesh_gives_its_vertices_and_ignores_faces(tmp_path):
+def test_ply_mesh_gives_its_vertices_first_and_only_them_with_mesh_vertices(tmp_path):
     points = _cloud(12)
     faces = RNG.integers(0, 12, size=(20, 3))
     path = tmp_path / "mesh.ply"
     path.write_bytes(_ply_bytes(_vertex_table(points), text=False, faces=faces))
 
-    cloud = read_cloud(path)
+    only = read_cloud(path, mesh="vertices")
+    np.testing.assert_array_equal(only.points, points)
+    assert only.source == str(path)
+    assert "vertex_indices" not in only.properties.dtype.names
+    assert only.triangles == 0 and only.surface_samples == 0
 
-    np.testing.assert_array_equal(cloud.points, points)
-    assert cloud.source == str(path)
-    assert "vertex_indices" not in cloud.properties.dtype.names
+    # 12 random corners leave the 20 triangles between them unsampled: points are added after the vertices
+    cloud = read_cloud(path)
+    assert cloud.triangles == 20 and cloud.surface_samples > 0
+    np.testing.assert_array_equal(cloud.points[:12], points)
+    assert cloud.points.shape == (12 + cloud.surface_samples, 3)
+    np.testing.assert_array_equal(cloud.properties["sampled"], np.repeat([0, 1], [12, cloud.surface_samples]))
+    np.testing.assert_array_equal(cloud.properties["x"][12:], cloud.points[12:, 0].astype(np.float32))
 
 
 def test_ply_with_list_element_before_vertex_is_read():
@@ -200,7 +208,7 @@ def test_off_with_nonzero_edge_count_round_trips(tmp_path):
     path = tmp_path / "m.off"
     path.write_text(_off_text(points, faces))  # third count is 24, not 0
 
-    cloud = read_cloud(path)
+    cloud = read_cloud(path, mesh="vertices")  # (random triangles: 'auto' would add points on them)
 
     assert cloud.format == "off"
     np.testing.assert_array_equal(cloud.points, points)
@@ -210,10 +218,12 @@ def test_off_variants_coff_comments_and_counts_on_keyword_line():
     points = RNG.normal(size=(7, 3))
     faces = RNG.integers(0, 7, size=(4, 3))
     coff = _off_text(points, faces, keyword="# a comment line\nCOFF", extra_columns=" 255 0 0 255")
-    np.testing.assert_array_equal(read_cloud(coff.encode()).points, points)
+    np.testing.assert_array_equal(read_cloud(coff.encode(), mesh="vertices").points, points)
     lines = _off_text(points, faces).splitlines()
     one_line = "\n".join([f"OFF {lines[1]}", *lines[2:]])  # counts on the keyword line
-    np.testing.assert_array_equal(read_cloud(one_line.encode(), "off").points, points)
+    np.testing.assert_array_equal(read_cloud(one_line.encode(), "off", mesh="vertices").points, points)
+    # the faces are read too, after the colour columns and on the one-line layout alike
+    assert read_cloud(coff.encode()).triangles == read_cloud(one_line.encode(), "off").triangles == 4
 
 
 @pytest.mark.parametrize("dtype", ["<f8", ">f4", "<i4"])
@@ -820,17 +830,21 @@ def test_stl_from_trimesh_gives_the_distinct_vertices_in_first_appearance_order(
     # every vertex in two triangles, so each corner appears twice in the file
     mesh = type(mesh)(vertices=points, faces=np.r_[mesh.faces, mesh.faces[:, ::-1]], process=False)
     data = _export(mesh, "stl" if kind == "binary" else "stl_ascii")
-    for cloud in (read_cloud(data, filename="part.stl"), read_cloud(data)):
+    for cloud in (read_cloud(data, filename="part.stl", mesh="vertices"), read_cloud(data, mesh="vertices")):
         assert cloud.format == "stl"
         np.testing.assert_array_equal(cloud.points, points)
         assert cloud.properties is None
+    # with 'auto' the same vertices come first, then the points on the (random, wide) triangles
+    cloud = read_cloud(data)
+    assert cloud.triangles == 20 and cloud.surface_samples > 0
+    np.testing.assert_array_equal(cloud.points[:30], points)
 
 
 def test_binary_stl_whose_header_says_solid_is_read_as_binary():
     points = _cloud(9)
     data = bytearray(_export(_mesh_of(points), "stl"))
     data[:80] = b"solid exported by a CAD package".ljust(80, b" ")
-    cloud = read_cloud(bytes(data))
+    cloud = read_cloud(bytes(data), mesh="vertices")
     assert cloud.format == "stl"
     np.testing.assert_array_equal(cloud.points, points.astype(np.float32))
 
@@ -846,24 +860,29 @@ def test_open3d_stl_and_obj_are_read(tmp_path):
         assert o3d.io.write_triangle_mesh(str(path), mesh)
         expected = points.astype(np.float32) if suffix == "stl" else points
         # Open3D's OBJ has 6 decimals
-        np.testing.assert_allclose(read_cloud(path).points, expected, atol=1e-5 if suffix == "obj" else 0)
+        np.testing.assert_allclose(read_cloud(path, mesh="vertices").points, expected,
+                                   atol=1e-5 if suffix == "obj" else 0)
+        assert read_cloud(path).triangles == 4  # and Open3D's faces are read
 
 
 def test_obj_from_trimesh_gives_v_lines_in_order_and_skips_the_rest():
-    points = _cloud(15)
+    # trimesh writes a fixed 17 decimals, which round-trips a double only from magnitude ~0.1 up
+    points = _cloud(15) + 10.0
     data = _export(_mesh_of(points), "obj", digits=17, include_normals=True)
     assert b"\nvn " in data and b"\nf " in data
-    for cloud in (read_cloud(data, filename="part.obj"), read_cloud(data)):
+    for cloud in (read_cloud(data, filename="part.obj", mesh="vertices"), read_cloud(data, mesh="vertices")):
         assert cloud.format == "obj"
         np.testing.assert_array_equal(cloud.points, points)
     # OBJ extras: a weight or colours after x y z, groups, materials, comments, CRLF
     text = ("# made by hand\r\nmtllib a.mtl\r\no thing\r\nv 1 2 3 1.0\r\nv 4 5 6 0.5 0.5 0.5\r\nvt 0 1\r\n"
             "v 7 8 9.5\r\nf 1 2 3\r\n")
-    np.testing.assert_array_equal(read_cloud(text.encode()).points, [[1, 2, 3], [4, 5, 6], [7, 8, 9.5]])
+    np.testing.assert_array_equal(read_cloud(text.encode(), mesh="vertices").points,
+                                  [[1, 2, 3], [4, 5, 6], [7, 8, 9.5]])
 
 
 def test_mesh_and_scanner_formats_give_the_same_cloud_id():
-    points = _cloud(24).astype(np.float32).astype(np.float64)
+    # float32-exact (PCD) and away from 0 (trimesh's OBJ has a fixed 17 decimals)
+    points = (_cloud(24) + 10.0).astype(np.float32).astype(np.float64)
     reference = cloud_id(read_cloud(_npy_bytes(points)).points)
     sources = {
         "obj": _export(_mesh_of(points), "obj", digits=17),
@@ -871,7 +890,7 @@ def test_mesh_and_scanner_formats_give_the_same_cloud_id():
         "pcd": _pcd_bytes(points.astype(np.float32), "binary"),
     }
     for fmt, data in sources.items():
-        assert cloud_id(read_cloud(data, fmt).points) == reference, fmt
+        assert cloud_id(read_cloud(data, fmt, mesh="vertices").points) == reference, fmt
 
 
 def test_new_formats_respect_max_points_from_their_headers():
@@ -1208,3 +1227,110 @@ def _damage_original(fmt: str, points: np.ndarray) -> bytes:
     if fmt == "e57":
         return _damage_original_e57(points.shape[0])
     return _export(_mesh_of(points), fmt)
+
+
+# --------------------------------------------------------------------------- mesh faces: surface samples
+
+
+def _cad_box():
+    import trimesh
+
+    return trimesh.creation.box(extents=(2.0, 1.0, 1.0))  # 8 vertices, 12 triangles, exact coordinates
+
+
+@pytest.mark.parametrize("file_type", ["stl", "stl_ascii", "obj", "off", "ply", "ply_ascii"])
+def test_every_mesh_format_adds_the_same_points_on_a_cad_box(file_type):
+    """The box's 8 corners leave its faces unsampled; every format reads its faces, and the points
+    added - which depend on the triangles' corners and their order only - are the same."""
+    box = _cad_box()
+    if file_type == "ply_ascii":
+        data = _export(box, "ply", encoding="ascii")
+    else:
+        data = _export(box, file_type)
+    cloud = read_cloud(data, "stl" if file_type.startswith("stl") else file_type.split("_")[0])
+    assert cloud.triangles == 12 and cloud.faces_unread is None
+    assert cloud.surface_samples > 1900 and cloud.n_points == 8 + cloud.surface_samples
+    assert cloud.surface_gap_share > 0.95 and cloud.sample_spacing == pytest.approx(np.sqrt(10 / 2000))
+    # the vertices first (STL in the order its corners first appear), then the points on the faces
+    assert {tuple(p) for p in cloud.points[:8]} == {tuple(p) for p in box.vertices}
+    np.testing.assert_array_equal(cloud.properties["sampled"], np.repeat([0, 1], [8, cloud.surface_samples]))
+    reference = read_cloud(_export(box, "off"), "off").points[8:]
+    np.testing.assert_array_equal(cloud.points[8:], reference)
+    np.testing.assert_allclose(np.min(np.array([1.0, 0.5, 0.5]) - np.abs(reference), axis=1), 0.0, atol=1e-12)
+
+
+def test_obj_faces_with_texture_and_normal_indices_negative_indices_and_a_quad():
+    text = ("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n"
+            "f -4/1/1 -3/1/1 -2//1 -1\n").encode()  # one quad, counted back from the last vertex
+    cloud = read_cloud(text, "obj")
+    assert cloud.triangles == 2 and cloud.surface_samples > 0
+    added = cloud.points[4:]
+    assert np.all(added[:, 2] == 0) and np.all((added[:, :2] >= 0) & (added[:, :2] <= 1))
+    assert read_cloud(text, "obj", mesh="vertices").n_points == 4
+
+
+@pytest.mark.parametrize("fmt, data, message, where", [
+    ("off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 99\n", "face 0 refers to vertex 99", "line 6"),
+    ("off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 one 2\n", "expected a face 'n i1 ... in'", "line 6"),
+    ("obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 x\n", "expected 'f v1 v2 v3 ...'", "line 4"),
+    ("obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "start at 1", "line 4"),
+    ("obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 -7\n", "face 0 refers to vertex -7 of 3", "line 4"),
+    ("obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "face 0 refers to vertex 4 of 3", "line 4"),
+])
+def test_damaged_faces_leave_the_cloud_its_vertices_and_say_where(fmt, data, message, where):
+    cloud = read_cloud(data, fmt)
+    assert cloud.n_points == 3 and cloud.surface_samples == 0 and cloud.triangles == 0
+    assert message in cloud.faces_unread and where in cloud.faces_unread
+
+
+def test_a_short_off_face_list_is_read_as_far_as_it_goes(caplog):
+    data = b"OFF\n4 3 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n3 0 1 3\n"  # announces 3 faces, has 2
+    with caplog.at_level(logging.WARNING, logger="volseg.io"):
+        cloud = read_cloud(data, "off")
+    assert cloud.triangles == 2 and cloud.surface_samples > 0 and cloud.faces_unread is None
+    assert "announces 3 faces but has only 2 face lines" in caplog.text
+    np.testing.assert_array_equal(cloud.points[:4], [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    assert np.all(cloud.points[4:].min(axis=1) == 0)  # on the two faces: z = 0 or y = 0
+
+
+def test_a_ply_face_out_of_range_and_a_ply_point_cloud():
+    points = _cloud(12)
+    bad = _ply_bytes(_vertex_table(points), text=False, faces=np.array([[0, 1, 2], [3, 4, 12]]))
+    cloud = read_cloud(bad)
+    assert cloud.n_points == 12 and "face 1 refers to vertex 12" in cloud.faces_unread
+    plain = read_cloud(_ply_bytes(_vertex_table(points), text=False))
+    assert plain.triangles == 0 and plain.faces_unread is None and plain.surface_samples == 0
+
+
+def test_samples_carry_their_nearest_vertexs_properties_at_their_own_coordinates():
+    from scipy.spatial import cKDTree
+
+    box = _cad_box()
+    table = np.empty(8, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("quality", "f8")])
+    for k, axis in enumerate("xyz"):
+        table[axis] = box.vertices[:, k]
+    table["red"], table["quality"] = np.arange(8) * 30, np.arange(8) / 8
+    cloud = read_cloud(_ply_bytes(table, text=False, faces=box.faces))
+    props, n = cloud.properties, 8
+    assert props.dtype.names == ("x", "y", "z", "red", "quality", "sampled")
+    np.testing.assert_array_equal(props["red"][:n], table["red"])
+    _, nearest = cKDTree(box.vertices).query(cloud.points[n:])
+    np.testing.assert_array_equal(props["red"][n:], table["red"][nearest])
+    np.testing.assert_array_equal(props["quality"][n:], table["quality"][nearest])
+    np.testing.assert_array_equal(props["x"][n:], cloud.points[n:, 0].astype(np.float32))
+    # the labelled PLY writes them: plyfile reads the sampled flag and the properties back
+    from volseg.output import labelled_ply_bytes
+
+    back = plyfile.PlyData.read(io.BytesIO(labelled_ply_bytes(cloud.points, np.zeros(cloud.n_points, int),
+                                                              props)))["vertex"].data
+    np.testing.assert_array_equal(back["sampled"], props["sampled"])
+    np.testing.assert_array_equal(back["quality"], props["quality"])  # (red is the label's colour there)
+
+
+def test_the_limits_bound_the_samples():
+    data = _export(_cad_box(), "stl")
+    assert read_cloud(data, max_points=100).n_points <= 100
+    assert read_cloud(data, max_surface_samples=0).n_points == 8
+    assert read_cloud(data, max_surface_samples=50).surface_samples <= 50
+    with pytest.raises(InputError, match="mesh must be one of auto, vertices"):
+        read_cloud(data, mesh="faces")

@@ -237,7 +237,10 @@
     }
     state.cloud = cloud;
     $("cloud-name").textContent = name || cloud.filename || "(no name)";
-    $("cloud-points").textContent = cloud.points.toLocaleString("en-US");
+    const added = cloud.mesh ? cloud.mesh.surface_samples : 0; // points added on a mesh's faces (CAD exports)
+    $("cloud-points").textContent = cloud.points.toLocaleString("en-US") + (added
+      ? ` (${(cloud.points - added).toLocaleString("en-US")} vertices + ${added.toLocaleString("en-US")} added on the faces)`
+      : "");
     const lo = cloud.bbox.min, hi = cloud.bbox.max;
     $("cloud-bbox").textContent = ["x", "y", "z"].map((a, i) => `${a} ${fmt(lo[i])} … ${fmt(hi[i])}`).join(", ");
     $("cloud-format").textContent = cloud.format;
