@@ -1329,7 +1329,7 @@ def _read_e57(data: bytes, max_points: int | None):
 
 def _ply_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
     """Triangles of a PLY's ``face`` element (its first list property), or None without one."""
-    header, _ = _parse_ply_header(data)
+    header, body_offset = _parse_ply_header(data)
     face = next((e for e in header.elements if e.name == "face"), None)
     if face is None or face.count == 0:
         return None
@@ -1337,6 +1337,9 @@ def _ply_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
     if not lists:
         raise ParseError("the PLY's face element has no list of vertex indices", where="header")
     name = "vertex_indices" if "vertex_indices" in lists else "vertex_index" if "vertex_index" in lists else lists[0]
+    triangles = _ply_plain_triangles(header, data, body_offset, header.elements.index(face))
+    if triangles is not None:
+        return _checked_faces(triangles, n_vertices, lambda k: f"face {k}")
     try:
         ply = plyfile.PlyData.read(io.BytesIO(data))
         polygons = ply["face"].data[name]
@@ -1346,6 +1349,35 @@ def _ply_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
                           lambda k: f"face {k}")
 
 
+def _ply_plain_triangles(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int) -> np.ndarray | None:
+    """The fast path of :func:`_ply_faces`: a face element of one list property whose every row is a
+    triangle, read as one array (plyfile reads lists row by row: 1 s for the horse's 97k faces);
+    None for any other layout (the general path)."""
+    face = header.elements[fi]
+    if len(face.properties) != 1 or any(_has_list(e) for e in header.elements[:fi]):
+        return None
+    if header.text:
+        lines = [line for line in data[body_offset:].splitlines() if line and not line.isspace()]
+        first = sum(e.count for e in header.elements[:fi])
+        rows = lines[first:first + face.count]
+        if len(rows) != face.count:
+            return None
+        try:
+            table = np.loadtxt(rows, dtype=np.int64, comments=None, ndmin=2)
+        except ValueError:
+            return None
+        return table[:, 1:] if table.shape[1] == 4 and np.all(table[:, 0] == 3) else None
+    order = header.byte_order
+    offset = body_offset + sum(e.count * e.dtype(order).itemsize for e in header.elements[:fi])
+    count_type, index_type = face.properties[0].list_dtype(order)
+    dtype = np.dtype([("n", count_type), ("i", index_type, (3,))])
+    if len(data) - offset < face.count * dtype.itemsize:
+        return None
+    table = np.frombuffer(data, dtype=dtype, count=face.count, offset=offset)
+    # a polygon of another size puts the rows out of step, and some count is then not 3
+    return table["i"].astype(np.int64) if np.all(table["n"] == 3) else None
+
+
 def _off_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
     """Triangles of an OFF's face lines ``n i1 … in [colour]``; a short face list is read as far as it goes."""
     _, _, n_faces, rest = _off_layout(data)  # (the header's vertex count is n_vertices: they were read)
@@ -1353,6 +1385,16 @@ def _off_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
     if len(face_lines) < n_faces:
         log.warning("OFF announces %d faces but has only %d face lines; the ones there are used",
                     n_faces, len(face_lines))
+    if not face_lines:
+        return None
+    lines = [number for number, _ in face_lines]
+    try:  # the fast path: every face a triangle "3 i j k" (any colour after it is left out)
+        table = np.loadtxt([c for _, c in face_lines], dtype=np.int64, usecols=(0, 1, 2, 3), comments=None,
+                           ndmin=2)
+        if table.shape[0] and np.all(table[:, 0] == 3):
+            return _checked_faces(table[:, 1:], n_vertices, lambda k: f"line {lines[k]}")
+    except ValueError:
+        pass
     polygons = []
     for number, content in face_lines:
         fields = content.split()
@@ -1364,7 +1406,6 @@ def _off_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
         except (ValueError, IndexError):
             raise ParseError(f"expected a face 'n i1 ... in', found {content.strip()[:60]!r}",
                              where=f"line {number}") from None
-    lines = [number for number, _ in face_lines]
     return _checked_faces(polygons, n_vertices, lambda k: f"line {lines[k]}") if polygons else None
 
 
@@ -1422,13 +1463,20 @@ def _stl_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
     return position.reshape(-1, 3) if position.size else None
 
 
-def _checked_faces(polygons: list[np.ndarray], n_vertices: int, where: RowWhere) -> np.ndarray:
-    """Polygons fan-triangulated, after every index is checked to name a vertex of the file."""
-    for k, polygon in enumerate(polygons):
-        if polygon.size and (polygon.min() < 0 or polygon.max() >= n_vertices):
-            bad = int(polygon[(polygon < 0) | (polygon >= n_vertices)][0])
-            raise ParseError(f"face {k} refers to vertex {bad}; the file has {n_vertices} vertices "
-                             f"(0 … {n_vertices - 1})", where=where(k))
+def _checked_faces(polygons: list[np.ndarray] | np.ndarray, n_vertices: int, where: RowWhere) -> np.ndarray:
+    """Polygons (or an (F, 3) array of triangles) fan-triangulated, after every index is checked to
+    name a vertex of the file."""
+    if isinstance(polygons, np.ndarray):
+        rows = np.flatnonzero(np.any((polygons < 0) | (polygons >= n_vertices), axis=1))
+        first_bad = int(rows[0]) if rows.size else None
+    else:
+        first_bad = next((k for k, p in enumerate(polygons) if p.size and (p.min() < 0 or p.max() >= n_vertices)),
+                         None)
+    if first_bad is not None:
+        polygon = np.asarray(polygons[first_bad])
+        bad = int(polygon[(polygon < 0) | (polygon >= n_vertices)][0])
+        raise ParseError(f"face {first_bad} refers to vertex {bad}; the file has {n_vertices} vertices "
+                         f"(0 … {n_vertices - 1})", where=where(first_bad))
     return fan_triangles(polygons)
 
 

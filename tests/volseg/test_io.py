@@ -1283,6 +1283,17 @@ def test_damaged_faces_leave_the_cloud_its_vertices_and_say_where(fmt, data, mes
     assert message in cloud.faces_unread and where in cloud.faces_unread
 
 
+@pytest.mark.parametrize("text", [False, True])
+def test_ply_polygons_of_several_sizes_are_fanned(text):
+    """A quad and a triangle: not the one-array path of triangles, plyfile's row-by-row one."""
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
+    data = _ply_bytes(_vertex_table(square), text=text, faces=[np.array([0, 1, 2, 3]), np.array([0, 1, 4])])
+    cloud = read_cloud(data)
+    assert cloud.triangles == 3 and cloud.surface_samples > 0 and cloud.faces_unread is None
+    added = cloud.points[5:]
+    assert np.all((added[:, 2] == 0) | (added[:, 1] == 0))  # on the square or on the triangle y = 0
+
+
 def test_a_short_off_face_list_is_read_as_far_as_it_goes(caplog):
     data = b"OFF\n4 3 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n3 0 1 3\n"  # announces 3 faces, has 2
     with caplog.at_level(logging.WARNING, logger="volseg.io"):
