@@ -421,7 +421,7 @@ MeshMode = Annotated[
         "leave the surface unsampled — a CAD export's flat faces and long slivers — after the vertices, so the "
         "first labels are the file's vertices' (`mesh.surface_samples` in the response counts the rest, and "
         "`labels.ply` marks them `sampled` = 1); an evenly meshed surface gets none.  `vertices`: the vertices "
-        "only.",
+        "only.  On `POST /v1/jobs` it applies to a multipart `cloud` file.",
     ),
 ]
 FilenameHint = Annotated[
