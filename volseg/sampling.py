@@ -7,8 +7,10 @@ rings of vertices joined by long slivers, so the vertices sample the fillets and
 rims and leave the faces empty.  The union of the points' Gaussians (Ω, docs/method.md
 §1) is then a set of tubes around the rims, not the shape, and the segmentation of
 those tubes means nothing.  :func:`surface_gap_samples` puts points on the faces where
-no vertex is near, at a spacing no finer than the vertices' own, so that the cloud
-covers the surface and a well-sampled mesh is left as it is.
+no vertex is near - at the vertices' median spacing, finer for a mesh of a few vertices,
+coarser where the surface would need more than the budget - when such gaps are at least
+half of the surface, so that the cloud covers the shape and a well-sampled mesh is left as
+it is.
 """
 
 from __future__ import annotations
