@@ -73,6 +73,8 @@ _SNIFF_BYTES = 4096
 # Statements an OBJ file starts with (vertices, groups, materials, ...), which no column of numbers does.
 _OBJ_KEYWORDS = frozenset({"v", "vn", "vt", "vp", "f", "l", "p", "o", "g", "s", "mtllib", "usemtl"})
 # A PCD header: comment lines, then VERSION (or FIELDS, where a writer leaves VERSION out).
+# What follows a vertex index in an OBJ face corner: "/vt", "/vt/vn" or "//vn".
+_OBJ_TEXTURE_AND_NORMAL = re.compile(r"/\S*")
 _PCD_HEADER = re.compile(rb"\A\s*(?:#[^\n]*\n\s*)*(?:VERSION|FIELDS)\s")
 
 RowWhere = Callable[[int], str]
@@ -1441,13 +1443,16 @@ def _obj_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
 
 
 def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
-    """The fast path of :func:`_obj_faces`: every face ``f i j k`` of three positive indices, read at
-    once; None when some face has more corners, slashes or relative indices (the general path)."""
+    """The fast path of :func:`_obj_faces`: every face ``f i j k`` of three positive indices (each
+    perhaps with its ``/vt/vn``), read at once; None when some face has more corners or relative
+    indices (the general path)."""
     faces = [content[1:] for _, content in lines if content[:2] in ("f ", "f\t")]
     if not faces:
         return np.empty((0, 3), dtype=np.int64)
-    if any(("/" in f) or ("-" in f) for f in faces):
+    if any("-" in f for f in faces):
         return None
+    if any("/" in f for f in faces):
+        faces = _OBJ_TEXTURE_AND_NORMAL.sub("", "\n".join(faces)).split("\n")
     try:
         table = np.loadtxt(faces, dtype=np.int64, comments=None, ndmin=2)
     except ValueError:

@@ -1269,6 +1269,15 @@ def test_obj_faces_with_texture_and_normal_indices_negative_indices_and_a_quad()
     assert read_cloud(text, "obj", mesh="vertices").n_points == 4
 
 
+def test_obj_triangles_with_texture_and_normal_indices_give_the_plain_ones_points():
+    vertices = "v 0 0 0\nv 2 0 0\nv 0 2 0\nv 0 0 2\nvt 0 0\nvn 0 0 1\n"
+    plain = read_cloud((vertices + "f 1 2 3\nf 1 2 4\n").encode(), "obj")
+    for faces in ("f 1/1/1 2/1/1 3/1/1\nf 1//1 2//1 4//1\n", "f 1/1 2/1 3/1\nf 1 2 4\n"):
+        cloud = read_cloud((vertices + faces).encode(), "obj")
+        assert cloud.triangles == 2 and cloud.surface_samples == plain.surface_samples > 0
+        np.testing.assert_array_equal(cloud.points, plain.points)
+
+
 @pytest.mark.parametrize("fmt, data, message, where", [
     ("off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 99\n", "face 0 refers to vertex 99", "line 6"),
     ("off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 one 2\n", "expected a face 'n i1 ... in'", "line 6"),
