@@ -382,7 +382,8 @@ async def _form_file(form, field: str) -> tuple[bytes, str | None]:
 _UPLOAD_BODY = {
     "description": "The cloud: multipart field `file`, or the raw file as the body (its Content-Type, and a "
     "filename via `?filename=`/`Content-Disposition` or a `?format=` hint). Formats: PLY (ASCII or binary), "
-    "XYZ/TXT/CSV columns, OFF, NPY (N×3), OBJ and STL (their vertices), PCD (ASCII, binary, binary_compressed), "
+    "XYZ/TXT/CSV columns, OFF, NPY (N×3), OBJ and STL (their vertices, and points on their faces where the "
+    "vertices leave most of the surface unsampled: see `mesh`), PCD (ASCII, binary, binary_compressed), "
     "LAS, LAZ and E57 (every scan in the file's frame), Leica PTS and PTX. A raw body's Content-Type may name "
     "the format too (model/obj, model/stl, application/vnd.las, "
     "application/vnd.laszip, model/off, ...; see docs/service.md, 'Input formats').",
