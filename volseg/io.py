@@ -72,9 +72,9 @@ _MAX_HEADER_BYTES = 1 << 20
 _SNIFF_BYTES = 4096
 # Statements an OBJ file starts with (vertices, groups, materials, ...), which no column of numbers does.
 _OBJ_KEYWORDS = frozenset({"v", "vn", "vt", "vp", "f", "l", "p", "o", "g", "s", "mtllib", "usemtl"})
-# A PCD header: comment lines, then VERSION (or FIELDS, where a writer leaves VERSION out).
 # What follows a vertex index in an OBJ face corner: "/vt", "/vt/vn" or "//vn".
 _OBJ_TEXTURE_AND_NORMAL = re.compile(r"/\S*")
+# A PCD header: comment lines, then VERSION (or FIELDS, where a writer leaves VERSION out).
 _PCD_HEADER = re.compile(rb"\A\s*(?:#[^\n]*\n\s*)*(?:VERSION|FIELDS)\s")
 
 RowWhere = Callable[[int], str]
@@ -206,9 +206,12 @@ def read_cloud(
     if len(data) == 0:
         raise ParseError("the input is empty (0 bytes)", where="file")
     fmt = _choose_format(data, format, name)
-    reader = _READERS[fmt]
+    faces_of = None  # a mesh's faces, read from what its vertex reader parsed (when they are wanted)
     try:
-        points, properties, row_where = reader(data, max_points)
+        if fmt in _MESH_READERS:
+            points, properties, row_where, faces_of = _MESH_READERS[fmt](data, max_points)
+        else:
+            points, properties, row_where = _READERS[fmt](data, max_points)
     except ParseError as exc:
         hinted = _with_sniff_hint(exc, data, fmt)
         if hinted is exc:
@@ -225,10 +228,10 @@ def read_cloud(
     _check_finite(points, row_where)
     log.debug("read %d points from %s (%s)", points.shape[0], name or "<bytes>", fmt)
     cloud = PointCloud(points=points, properties=properties, format=fmt, source=name)
-    if mesh == "auto" and fmt in _FACE_READERS:
+    if mesh == "auto" and faces_of is not None:
         # The vertices were read: damaged faces cost the samples, not the upload.
         try:
-            cloud = _with_surface_samples(cloud, data, max_points, max_surface_samples)
+            cloud = _with_surface_samples(cloud, faces_of, max_points, max_surface_samples)
         except VolsegError as exc:
             cloud.faces_unread = exc.message + (f" ({exc.where})" if exc.where else "")
         except MemoryError:
@@ -400,6 +403,7 @@ def _as_points(columns: np.ndarray) -> np.ndarray:
 
 
 def _read_ply(data: bytes, max_points: int | None):
+    """The ``vertex`` element, and (deferred) the ``face`` element's triangles."""
     header, body_offset = _parse_ply_header(data)
     names = [e.name for e in header.elements]
     if "vertex" not in names:
@@ -417,7 +421,7 @@ def _read_ply(data: bytes, max_points: int | None):
     if not header.text:
         _check_byte_order(table, header.byte_order)
     points = _as_points(np.stack([table["x"], table["y"], table["z"]], axis=1))
-    return points, table, lambda i: f"vertex {i}"
+    return points, table, lambda i: f"vertex {i}", lambda: _ply_faces(header, data, body_offset, points.shape[0])
 
 
 def _parse_ply_header(data: bytes) -> tuple[plyfile.PlyData, int]:
@@ -716,17 +720,22 @@ def _structured(columns: dict[str, np.ndarray], rows: int) -> np.ndarray:
 
 def _columns_as_properties(table: np.ndarray, names: list[str] | None) -> np.ndarray:
     fields = _property_names(names, table.shape[1])
-    properties = np.empty(table.shape[0], dtype=[(name, table.dtype) for name in fields])
-    for column, name in enumerate(fields):
-        properties[name] = table[:, column]
-    return properties
+    return _structured({name: table[:, column] for column, name in enumerate(fields)}, table.shape[0])
+
+
+def _free_name(name: str, taken) -> str:
+    """``name``, with ``_`` appended until it is none of ``taken``."""
+    while name in taken:
+        name += "_"
+    return name
 
 
 # --------------------------------------------------------------------------- OFF
 
 
 def _read_off(data: bytes, max_points: int | None):
-    counts_line, n_vertices, _, rest = _off_layout(data)
+    """The vertex lines, and (deferred) the face lines' triangles."""
+    counts_line, n_vertices, n_faces, rest = _off_layout(data)
     _check_count(n_vertices, max_points, where=f"line {counts_line}")
     if len(rest) < n_vertices:
         raise ParseError(f"truncated OFF: the header announces {n_vertices} vertices but only {len(rest)} "
@@ -734,13 +743,14 @@ def _read_off(data: bytes, max_points: int | None):
     vertex_lines = rest[:n_vertices]
     contents = [c for _, c in vertex_lines]
     if not contents:  # "0 0 0": nothing for loadtxt to read (it would only warn); refused below as no points
-        return _as_points(np.empty((0, 3))), None, lambda i: f"line {counts_line}"
+        return _as_points(np.empty((0, 3))), None, lambda i: f"line {counts_line}", None
     try:
         table = np.loadtxt(contents, dtype=np.float64, usecols=(0, 1, 2), comments=None, ndmin=2)
     except ValueError as exc:
         raise _locate_vertex_error(vertex_lines, exc, "OFF") from exc
     line_numbers = np.array([n for n, _ in vertex_lines])
-    return _as_points(table), None, lambda i: f"line {line_numbers[i]}"
+    return (_as_points(table), None, lambda i: f"line {line_numbers[i]}",
+            lambda: _off_faces(rest[n_vertices:], n_vertices, n_faces))
 
 
 def _off_layout(data: bytes) -> tuple[int, int, int, list[tuple[int, str]]]:
@@ -850,20 +860,20 @@ def _npy_header(stream: io.BytesIO) -> tuple[tuple[int, ...], np.dtype, int]:
 
 def _read_obj(data: bytes, max_points: int | None):
     """The ``v x y z [w | r g b]`` lines of a Wavefront OBJ, in file order; the rest is ignored."""
+    lines = _significant_lines(_decode_text(data))
     # (line number, what follows the "v") of every vertex statement
     vertex_lines = [(number, words[1] if len(words) > 1 else "")
-                    for number, content in _significant_lines(_decode_text(data))
-                    for words in [content.split(None, 1)] if words[0] == "v"]
+                    for number, content in lines for words in [content.split(None, 1)] if words[0] == "v"]
     _check_count(len(vertex_lines), max_points, where="file")
     if not vertex_lines:  # refused by read_cloud as no points
-        return _as_points(np.empty((0, 3))), None, lambda i: "file"
+        return _as_points(np.empty((0, 3))), None, lambda i: "file", None
     try:
         table = np.loadtxt([rest for _, rest in vertex_lines], dtype=np.float64, usecols=(0, 1, 2), comments=None,
                            ndmin=2)
     except ValueError as exc:
         raise _locate_vertex_error(vertex_lines, exc, "OBJ", "'v x y z'") from exc
     line_numbers = np.array([number for number, _ in vertex_lines])
-    return _as_points(table), None, lambda i: f"line {line_numbers[i]}"
+    return _as_points(table), None, lambda i: f"line {line_numbers[i]}", lambda: _obj_faces(lines, len(vertex_lines))
 
 
 # --------------------------------------------------------------------------- STL
@@ -887,12 +897,14 @@ def _is_binary_stl(data: bytes) -> bool:
 
 
 def _read_stl(data: bytes, max_points: int | None):
-    """The distinct corners of an STL's triangles, in the order they first appear."""
+    """The distinct corners of an STL's triangles, in the order they first appear, and
+    (deferred) the triangles as indices of them."""
     corners, corner_where = _stl_corners(data)
-    first, _ = _first_appearances(corners)
+    first, position = _first_appearances(corners)
     _check_count(first.size, max_points, where="file")
     points = _as_points(corners[first])
-    return points, None, lambda i: corner_where(int(first[i]))
+    return (points, None, lambda i: corner_where(int(first[i])),
+            lambda: position.reshape(-1, 3) if position.size else None)
 
 
 def _stl_corners(data: bytes) -> tuple[np.ndarray, RowWhere]:
@@ -1165,9 +1177,7 @@ def _las_dimensions(las, points: np.ndarray) -> np.ndarray:
         values = np.asarray(las[name])
         if values.ndim != 1:
             continue  # an extra-bytes array dimension
-        safe = re.sub(r"\W", "_", name) or "dimension"
-        while safe in columns:
-            safe += "_"
+        safe = _free_name(re.sub(r"\W", "_", name) or "dimension", columns)
         columns[safe] = values.astype(np.uint8) if values.dtype == bool else values
     return _structured(columns, points.shape[0])
 
@@ -1329,9 +1339,8 @@ def _read_e57(data: bytes, max_points: int | None):
 # --------------------------------------------------------------------------- mesh faces
 
 
-def _ply_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
+def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertices: int) -> np.ndarray | None:
     """Triangles of a PLY's ``face`` element (its first list property), or None without one."""
-    header, body_offset = _parse_ply_header(data)
     face = next((e for e in header.elements if e.name == "face"), None)
     if face is None or face.count == 0:
         return None
@@ -1380,10 +1389,10 @@ def _ply_plain_triangles(header: plyfile.PlyData, data: bytes, body_offset: int,
     return table["i"].astype(np.int64) if np.all(table["n"] == 3) else None
 
 
-def _off_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
-    """Triangles of an OFF's face lines ``n i1 … in [colour]``; a short face list is read as far as it goes."""
-    _, _, n_faces, rest = _off_layout(data)  # (the header's vertex count is n_vertices: they were read)
-    face_lines = rest[n_vertices:n_vertices + n_faces]
+def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: int) -> np.ndarray | None:
+    """Triangles of an OFF's face lines ``n i1 … in [colour]`` (the significant lines after the
+    vertex lines); a short face list is read as far as it goes."""
+    face_lines = after_vertices[:n_faces]
     if len(face_lines) < n_faces:
         log.warning("OFF announces %d faces but has only %d face lines; the ones there are used",
                     n_faces, len(face_lines))
@@ -1411,13 +1420,12 @@ def _off_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
     return _checked_faces(polygons, n_vertices, lambda k: f"line {lines[k]}") if polygons else None
 
 
-def _obj_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
+def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
     """Triangles of an OBJ's ``f`` lines (``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; negative = relative)."""
-    lines_of_file = _significant_lines(_decode_text(data))
     triangles = _obj_plain_triangles(lines_of_file, n_vertices)
     if triangles is not None:
         return triangles if triangles.size else None
-    polygons, lines, seen = [], [], 0
+    polygons, seen = [], 0
     for number, content in lines_of_file:
         words = content.split()
         if words[0] == "v":
@@ -1438,8 +1446,7 @@ def _obj_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
                     raise ParseError(f"face {len(polygons)} refers to vertex {original} of {n_vertices} "
                                      "(OBJ counts from 1, or back from -1 before the face)", where=f"line {number}")
             polygons.append(np.array(resolved, dtype=np.int64))
-            lines.append(number)
-    return _checked_faces(polygons, n_vertices, lambda k: f"line {lines[k]}") if polygons else None
+    return fan_triangles(polygons) if polygons else None  # (every index checked above, in the file's numbering)
 
 
 def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
@@ -1462,12 +1469,6 @@ def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.nd
     return table - 1
 
 
-def _stl_faces(data: bytes, n_vertices: int) -> np.ndarray | None:
-    corners, _ = _stl_corners(data)
-    _, position = _first_appearances(corners)
-    return position.reshape(-1, 3) if position.size else None
-
-
 def _checked_faces(polygons: list[np.ndarray] | np.ndarray, n_vertices: int, where: RowWhere) -> np.ndarray:
     """Polygons (or an (F, 3) array of triangles) fan-triangulated, after every index is checked to
     name a vertex of the file."""
@@ -1485,18 +1486,15 @@ def _checked_faces(polygons: list[np.ndarray] | np.ndarray, n_vertices: int, whe
     return fan_triangles(polygons)
 
 
-#: Formats that may hold a mesh's faces, and how to read them: (data, n_vertices) -> (F, 3) or None.
-_FACE_READERS = {"ply": _ply_faces, "off": _off_faces, "obj": _obj_faces, "stl": _stl_faces}
 #: ``read_cloud``'s ``mesh``: 'auto' adds points on the faces where the vertices leave gaps, 'vertices' does not.
 MESH_MODES = ("auto", "vertices")
-MESH_FORMATS = tuple(_FACE_READERS)
 
 
-def _with_surface_samples(cloud: PointCloud, data: bytes, max_points: int | None,
+def _with_surface_samples(cloud: PointCloud, faces_of: Callable[[], np.ndarray | None], max_points: int | None,
                           max_samples: int) -> PointCloud:
     """The cloud with points added on its mesh's faces where its vertices leave gaps."""
     n = cloud.n_points
-    faces = _FACE_READERS[cloud.format](data, n)
+    faces = faces_of()
     if faces is None or faces.shape[0] == 0:
         return cloud
     budget = max_samples if max_points is None else min(max_samples, max_points - n)
@@ -1527,21 +1525,15 @@ def _sample_properties(properties: np.ndarray | None, n_vertices: int, points: n
         if axis in properties.dtype.names:
             added[axis] = column
     table = np.concatenate([properties, added])
-    name = "sampled"
-    while name in table.dtype.names:
-        name += "_"
-    return rfn.append_fields(table, name, flag, usemask=False)
+    return rfn.append_fields(table, _free_name("sampled", table.dtype.names), flag, usemask=False)
 
 
+#: The readers of point clouds: (data, max_points) -> (points, properties, where).
 _READERS = {
-    "ply": _read_ply,
     "xyz": _read_text_columns,
     "txt": _read_text_columns,
     "csv": _read_text_columns,
-    "off": _read_off,
     "npy": _read_npy,
-    "obj": _read_obj,
-    "stl": _read_stl,
     "pcd": _read_pcd,
     "las": _read_las,
     "laz": _read_las,
@@ -1549,3 +1541,9 @@ _READERS = {
     "pts": _read_pts,
     "ptx": _read_ptx,
 }
+#: The readers of meshes: (data, max_points) -> (points, properties, where, faces), ``faces()`` the
+#: triangles (F, 3) over the vertices, or None without faces, read from what the vertices' reading
+#: parsed (so a mesh is decoded once) and only when they are wanted.
+_MESH_READERS = {"ply": _read_ply, "off": _read_off, "obj": _read_obj, "stl": _read_stl}
+#: Formats that may hold a mesh's faces.
+MESH_FORMATS = tuple(_MESH_READERS)

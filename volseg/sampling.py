@@ -124,7 +124,10 @@ def surface_gap_samples(
     empty_points, empty_nearest = np.empty((0, 3)), np.empty(0, dtype=np.int64)
     if max_samples < 1 or faces.shape[0] == 0 or vertices.shape[0] < 2:
         return SurfaceSamples(empty_points, empty_nearest, 0.0, 0, 0.0)
-    area = sum(float(_triangle_areas(vertices, faces[i:i + _CHUNK]).sum()) for i in range(0, faces.shape[0], _CHUNK))
+    # one float per triangle (the corners are what the chunks below bound)
+    areas_all = np.concatenate([_triangle_areas(vertices, faces[i:i + _CHUNK])
+                                for i in range(0, faces.shape[0], _CHUNK)])
+    area = float(areas_all.sum())
     if not np.isfinite(area) or area <= 0.0:
         return SurfaceSamples(empty_points, empty_nearest, 0.0, 0, 0.0)
     tree = cKDTree(vertices)
@@ -133,8 +136,7 @@ def surface_gap_samples(
     kept_points, kept_nearest = [], []
     running, placed = 0.0, 0
     for start in range(0, faces.shape[0], _CHUNK):
-        chunk = faces[start:start + _CHUNK]
-        areas = _triangle_areas(vertices, chunk)
+        chunk, areas = faces[start:start + _CHUNK], areas_all[start:start + _CHUNK]
         # Each triangle's count is its step of floor(running area / s²): the counts add up
         # to floor(area / s²) <= max_samples, and small triangles still get their share.
         cumulative = np.floor((running + np.cumsum(areas)) / spacing**2)
