@@ -231,9 +231,11 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
             validate_points(cloud.points)
         except DegenerateInput as exc:
             raise _explain_outliers(cloud.points, exc) from None
-    cid = cloud_id(cloud.points)
+    cid = cloud_id(cloud.points, cloud.faces)
     if not svc.store.exists("clouds", cid):
         arrays = {"points": np.ascontiguousarray(cloud.points, dtype=np.float64)}
+        if cloud.faces is not None:
+            arrays["faces"] = cloud.faces  # for the labelled mesh (labels.ply, face-labels)
         props = cloud.properties
         names: list[str] = []
         if props is not None and props.dtype.names:
@@ -250,6 +252,7 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
             "filename": _safe_name(filename) if filename else None,
             "properties": names,
             "created_at": time.time(),
+            "faces": cloud.faces is not None,  # its triangles are stored beside the points (older clouds have none)
             "mesh": {
                 "triangles": cloud.triangles,
                 "surface_samples": cloud.surface_samples,
@@ -1058,34 +1061,66 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _labels_responses(description: str) -> dict:
+    """The responses of a list of labels: JSON, NPY or CSV."""
+    return {
+        200: {
+            "content": {NPY: {"schema": {"type": "string", "format": "binary"}}, CSV: {"schema": {"type": "string"}}},
+            "description": description + ' `{"labels": [...]}` (JSON); `?format=npy` an int32 NPY array; '
+            "`?format=csv` rows `index,label`.",
+        },
+        **_problems(404, 409, 422, 503),
+    }
+
+
+def _labels_response(labels: np.ndarray, format: str, filename: str) -> Response:
+    """``labels`` as JSON, or as an NPY or CSV attachment ``<filename>.<format>``."""
+    from volseg.output import labels_bytes
+
+    if format == "json":
+        return Response(labels_bytes(labels, "json"), media_type="application/json")
+    return Response(
+        labels_bytes(labels, format),
+        media_type=NPY if format == "npy" else CSV,
+        headers={"Content-Disposition": f'attachment; filename="{filename}.{format}"'},
+    )
+
+
 @router.get(
     "/v1/jobs/{job_id}/labels",
     operation_id="get_labels",
     tags=["results"],
     summary="Region of every point",
     response_model=S.Labels,
-    responses={
-        200: {
-            "content": {NPY: {"schema": {"type": "string", "format": "binary"}}, CSV: {"schema": {"type": "string"}}},
-            "description": '`{"labels": [...]}` in input order (JSON); `?format=npy` an int32 NPY '
-            "array; `?format=csv` rows `index,label`.",
-        },
-        **_problems(404, 409, 422, 503),
-    },
+    responses=_labels_responses("The region of every point, in input order."),
 )
 def get_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json", "npy", "csv"] = "json"):
-    from volseg.output import labels_bytes
-
     _, art = _result(svc, request, job_id, "labels", ["labels"])
-    labels = art.arrays["labels"]
-    if format == "json":
-        return Response(labels_bytes(labels, "json"), media_type="application/json")
-    media = NPY if format == "npy" else CSV
-    return Response(
-        labels_bytes(labels, format),
-        media_type=media,
-        headers={"Content-Disposition": f'attachment; filename="labels-{job_id}.{format}"'},
-    )
+    return _labels_response(art.arrays["labels"], format, f"labels-{job_id}")
+
+
+@router.get(
+    "/v1/jobs/{job_id}/face-labels",
+    operation_id="get_face_labels",
+    tags=["results"],
+    summary="Region of every face of a mesh",
+    response_model=S.Labels,
+    responses=_labels_responses(
+        "Of a cloud uploaded as a mesh with its faces (`mesh.triangles` > 0): one label per triangle, in the "
+        "file's face order (polygons fanned into triangles in order), the label two or three of its corners "
+        "share, else its first corner's — the rule the benchmark harness uses; 404 `no_faces` for a point cloud."
+    ),
+)
+def get_face_labels(job_id: JobId, svc: Svc, request: Request, format: Literal["json", "npy", "csv"] = "json"):
+    from volseg.output import face_labels
+
+    rec, art = _result(svc, request, job_id, "labels", ["labels"])
+    if not _load(svc, "clouds", rec.cloud_id, []).meta.get("faces"):
+        raise Problem(404, f"cloud {rec.cloud_id} has no faces: it was not uploaded as a mesh with its faces "
+                      "(a point cloud, ?mesh=vertices, or faces that could not be read); GET "
+                      f"/v1/jobs/{job_id}/labels has the labels of its points", code="no_faces")
+    faces = _load(svc, "clouds", rec.cloud_id, ["faces"]).arrays["faces"]
+    return _labels_response(face_labels(faces, art.arrays["labels"]), format, f"face-labels-{job_id}")
 
 
 @router.get(
@@ -1141,7 +1176,9 @@ def _download_stem(svc: Services, rec: JobRecord) -> str:
     responses={
         200: {
             **_binary(
-                PLY, "Binary little-endian PLY: the input's vertex properties plus `label` and `red green blue`."
+                PLY, "Binary little-endian PLY: the input's vertex properties plus `label` and `red green blue`; "
+                "of a mesh uploaded with its faces also a `face` element (`vertex_indices`, and `label` and "
+                "`red green blue` of the label two or three corners share, else the first corner's)."
             ),
             "headers": {
                 "Content-Disposition": {"description": '`attachment; filename="….ply"`', "schema": {"type": "string"}}
@@ -1157,7 +1194,8 @@ def get_labels_ply(job_id: JobId, svc: Svc, request: Request, encoding: Literal[
     labels = art.arrays["labels"]
     cloud = _load(svc, "clouds", rec.cloud_id)
     data = labelled_ply_bytes(
-        cloud.arrays["points"], labels, cloud.arrays.get("properties"), binary=encoding == "binary"
+        cloud.arrays["points"], labels, cloud.arrays.get("properties"), binary=encoding == "binary",
+        faces=cloud.arrays.get("faces"),
     )
     filename = f"{_download_stem(svc, rec)}-{rec.spec['segmentation']['regions']}-regions.ply"
     return Response(data, media_type=PLY, headers={"Content-Disposition": f'attachment; filename="{filename}"'})

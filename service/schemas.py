@@ -69,7 +69,8 @@ class Cloud(BaseModel):
     id: str = Field(
         pattern=HEX64,
         description="SHA-256 of the parsed points (little-endian float64, input order): "
-        "the same cloud in another format has the same id.",
+        "the same cloud in another format has the same id; of a mesh read with its faces, of the points "
+        "and the triangles (another cloud than its vertices alone).",
     )
     points: int = Field(ge=1, description="Number of points.")
     bbox: BoundingBox = Field(description="Axis-aligned bounding box.")

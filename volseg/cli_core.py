@@ -439,7 +439,8 @@ def cmd_segment(a) -> int:
                               f"eigenpairs; there are {eig.k}", code="invalid_spec")
         seg = compute_segmentation(dens, eig, seg_params, progress=reporter.stage("segmentation"))
         try:
-            write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii)
+            write_labelled_ply(a.output, cloud.points, seg.labels, cloud.properties, binary=not a.ascii,
+                               faces=cloud.faces)
             if a.labels:
                 write_labels(a.labels, seg.labels, label_format)
             if a.eigen_out and not a.eigen_dir:
@@ -535,7 +536,8 @@ def register(sub) -> None:
                        description="Run density, eigensolve and VPCMS segmentation and write a labelled PLY.")
     p.add_argument("input", help=_INPUT_HELP)
     _add_mesh_option(p)
-    p.add_argument("-o", "--output", required=True, metavar="OUTPUT.ply", help="labelled PLY to write")
+    p.add_argument("-o", "--output", required=True, metavar="OUTPUT.ply",
+                   help="labelled PLY to write (of a mesh read with its faces, the labelled mesh)")
     p.add_argument("--labels", default=None, metavar="OUT.npy",
                    help="also write the labels; the suffix picks the format: .npy, .json or .csv")
     p.add_argument("--eigen-dir", default=None, help="reuse the output directory of an earlier `volseg eigen`")

@@ -114,6 +114,11 @@ class PointCloud:
         points are added only from a half up (:func:`volseg.sampling.surface_gap_samples`).
     faces_unread : str or None
         Why a mesh's faces could not be read (the cloud is then its vertices).
+    faces : (F, 3) int32 or None
+        Of a mesh read with ``mesh='auto'``: its faces as triangles (polygons fanned), indices
+        of the file's vertices, the first rows of ``points`` (None for a point cloud, with
+        ``mesh='vertices'`` or where the faces could not be read).  They are part of the
+        cloud's :func:`cloud_id`, and the labelled PLY carries them with a label each.
     """
 
     points: np.ndarray
@@ -125,22 +130,34 @@ class PointCloud:
     sample_spacing: float | None = None
     surface_gap_share: float | None = None
     faces_unread: str | None = None
+    faces: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
         return int(self.points.shape[0])
 
 
-def cloud_id(points: np.ndarray) -> str:
-    """SHA-256 hex digest of the coordinates as little-endian float64, -0.0 counted as 0.0.
+def cloud_id(points: np.ndarray, faces: np.ndarray | None = None) -> str:
+    """SHA-256 hex digest of the coordinates as little-endian float64, -0.0 counted as 0.0,
+    and of a mesh's triangles.
 
     The same cloud read from another format (or another float width that converts
     to the same doubles) has the same id.  Adding 0.0 turns -0.0 into 0.0 and leaves
     every other double as it is: a text file's "-0" and a LAS file's scaled zero are
     the same coordinate, and the ids of clouds without a negative zero do not change.
+
+    ``faces`` (``PointCloud.faces``, (F, 3)), when given and not empty, enter the hash after
+    the coordinates as little-endian int64, behind a 15-byte separator (so that the bytes
+    hashed are never a plain cloud's, whose length is a multiple of 24): a mesh read with
+    its faces is another cloud than its vertices alone (its labelled PLY has the faces), and
+    the same mesh from PLY, OFF, OBJ or STL with the same vertex order is one cloud.
+    Without faces the id is that of the coordinates alone.
     """
     coordinates = np.ascontiguousarray(points, dtype="<f8") + 0.0
-    return hashlib.sha256(coordinates.astype("<f8", copy=False).tobytes()).hexdigest()
+    digest = hashlib.sha256(coordinates.astype("<f8", copy=False).tobytes())
+    if faces is not None and len(faces):
+        digest.update(b"\0volseg-faces\0" + np.ascontiguousarray(faces, dtype="<i8").tobytes())
+    return digest.hexdigest()
 
 
 def read_cloud(
@@ -1506,6 +1523,7 @@ def _with_surface_samples(cloud: PointCloud, faces_of: Callable[[], np.ndarray |
         cloud.properties = properties
     cloud.triangles, cloud.surface_samples = int(faces.shape[0]), int(added)
     cloud.sample_spacing, cloud.surface_gap_share = samples.spacing, samples.gap_share
+    cloud.faces = np.ascontiguousarray(faces, dtype=np.int32)
     if not added:
         return cloud
     log.info("added %d surface samples to the %d vertices of %s (spacing %.4g, %d triangles)",

@@ -377,8 +377,24 @@ def vertex_labels_to_faces(mesh: TriMesh, vertex_labels) -> np.ndarray:
         raise InputError(
             f"need one label per vertex ({mesh.n_vertices}), got shape {vl.shape}", code="bad_labels"
         )
-    vl = vl.astype(np.int64, copy=False)
-    c = vl[mesh.faces]
+    return majority_face_labels(mesh.faces, vl)
+
+
+def majority_face_labels(faces: np.ndarray, vertex_labels: np.ndarray) -> np.ndarray:
+    """The rule of :func:`vertex_labels_to_faces` on bare arrays.
+
+    Parameters
+    ----------
+    faces : (F, 3) int array
+        Vertex indices of the triangles (each below ``len(vertex_labels)``).
+    vertex_labels : (V,) int array
+
+    Returns
+    -------
+    (F,) int64 array
+        The label two or three corners share, else the first corner's.
+    """
+    c = np.asarray(vertex_labels).astype(np.int64, copy=False)[np.asarray(faces)]
     a, b, d = c[:, 0], c[:, 1], c[:, 2]
     # a wins if a==b or a==c or all differ; only b==c (!= a) makes b win
     return np.where((b == d) & (a != b), b, a)

@@ -69,8 +69,9 @@ def write_labelled_ply(
     properties: np.ndarray | None = None,
     *,
     binary: bool = True,
+    faces=None,
 ) -> None:
-    """Write the cloud as a PLY with per-vertex ``label`` and ``red green blue``.
+    """Write the cloud as a PLY with per-vertex ``label`` and ``red green blue`` (and a mesh's faces).
 
     Parameters
     ----------
@@ -86,26 +87,92 @@ def write_labelled_ply(
         converted to the nearest PLY type.
     binary : bool
         Binary little-endian (default) or ASCII.
+    faces : (F, 3) int array_like, optional
+        A mesh's triangles over the points (``PointCloud.faces``: the file's vertices are the
+        first rows, points added on the faces come after them and no face uses them).  They are
+        written as a ``face`` element — ``vertex_indices`` (a list of three ``int``), ``label``
+        and ``red green blue`` — and each face has the label two or three of its corners share,
+        else its first corner's (:func:`volseg.mesh.majority_face_labels`, the benchmark
+        harness's rule), so that a mesh viewer shows the labelled mesh.
     """
-    ply = _labelled_ply(points, labels, properties, binary)
+    ply = _labelled_ply(points, labels, properties, binary, faces)
     if isinstance(path_or_file, (str, PathLike)):
         Path(fspath(path_or_file)).write_bytes(_ply_bytes(ply))
     else:
-        ply.write(path_or_file)
+        path_or_file.write(_ply_bytes(ply))
 
 
-def labelled_ply_bytes(points, labels, properties: np.ndarray | None = None, *, binary: bool = True) -> bytes:
+def labelled_ply_bytes(points, labels, properties: np.ndarray | None = None, *, binary: bool = True,
+                       faces=None) -> bytes:
     """The content :func:`write_labelled_ply` would write."""
-    return _ply_bytes(_labelled_ply(points, labels, properties, binary))
+    return _ply_bytes(_labelled_ply(points, labels, properties, binary, faces))
+
+
+def face_labels(faces, labels) -> np.ndarray:
+    """Label of every face: the one two or three corners share, else the first corner's.
+
+    Parameters
+    ----------
+    faces : (F, 3) int array_like
+        Triangles, indices of ``labels``' points.
+    labels : (N,) int array_like
+        Per-point labels.
+
+    Returns
+    -------
+    (F,) int64
+    """
+    from .mesh import majority_face_labels
+
+    return majority_face_labels(_as_faces(faces, len(labels)), _as_labels(labels))
 
 
 def _ply_bytes(ply: plyfile.PlyData) -> bytes:
+    """The file's bytes, as plyfile writes them, each element in one array operation.
+
+    plyfile writes an element with a list property one row at a time (5 µs a face), and every row
+    of an ASCII file with a ``savetxt`` call of its own (15 µs a face, 17 µs a point).  Here the
+    only list property is the faces' ``vertex_indices`` of three corners, so a binary element is
+    one packed array (a count byte 3, three int32, then the scalars) and an ASCII one is one
+    ``savetxt`` of the rows as doubles in plyfile's ``%.18g`` — the same bytes (every PLY scalar
+    is a double exactly).  Vertex list properties (kept from an input PLY) take plyfile's own way.
+    """
+    if any(isinstance(prop, plyfile.PlyListProperty) for prop in ply["vertex"].properties):
+        buffer = io.BytesIO()
+        ply.write(buffer)
+        return buffer.getvalue()
+    parts = [ply.header.encode("ascii") + b"\n"]
+    for element in ply.elements:
+        parts.append(_ascii_rows(element) if ply.text else _binary_rows(element))
+    return b"".join(parts)
+
+
+def _binary_rows(element: plyfile.PlyElement) -> bytes:
+    data = element.data
+    if not any(isinstance(prop, plyfile.PlyListProperty) for prop in element.properties):
+        return data.astype(element.dtype("<"), copy=False).tobytes()
+    rows = np.empty(element.count, dtype=[("count", "u1")] + data.dtype.newbyteorder("<").descr)
+    rows["count"] = 3  # the faces' vertex_indices, three a row (_face_table)
+    for name in data.dtype.names:
+        rows[name] = data[name]
+    return rows.tobytes()
+
+
+def _ascii_rows(element: plyfile.PlyElement) -> bytes:
+    columns = []
+    for prop in element.properties:
+        column = element.data[prop.name]
+        if isinstance(prop, plyfile.PlyListProperty):
+            columns += [np.full(element.count, 3.0), *column.T]
+        else:
+            columns.append(column)
     buffer = io.BytesIO()
-    ply.write(buffer)
+    if element.count:
+        np.savetxt(buffer, np.column_stack(columns).astype(np.float64), "%.18g", newline="\n")
     return buffer.getvalue()
 
 
-def _labelled_ply(points, labels, properties, binary: bool) -> plyfile.PlyData:
+def _labelled_ply(points, labels, properties, binary: bool, faces=None) -> plyfile.PlyData:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), not {points.shape}")
@@ -116,8 +183,35 @@ def _labelled_ply(points, labels, properties, binary: bool) -> plyfile.PlyData:
     if properties is not None and properties.shape[0] != n:
         raise ValueError(f"properties have {properties.shape[0]} rows for {n} points")
     vertex = _vertex_table(points, labels, properties)
-    element = plyfile.PlyElement.describe(vertex, "vertex")
-    return plyfile.PlyData([element], text=not binary, byte_order="<", comments=["volseg labelled point cloud"])
+    elements = [plyfile.PlyElement.describe(vertex, "vertex")]
+    comment = "volseg labelled point cloud"
+    if faces is not None:
+        elements.append(plyfile.PlyElement.describe(_face_table(_as_faces(faces, n), labels), "face"))
+        comment = "volseg labelled mesh"
+    return plyfile.PlyData(elements, text=not binary, byte_order="<", comments=[comment])
+
+
+def _as_faces(faces, n_points: int) -> np.ndarray:
+    array = np.asarray(faces)
+    if array.ndim != 2 or array.shape[1] != 3 or (array.size and array.dtype.kind not in "iu"):
+        raise ValueError(f"faces must be an (F, 3) integer array, not shape {array.shape} of {array.dtype}")
+    if array.size and (array.min() < 0 or array.max() >= n_points):
+        raise ValueError(f"faces refer to points outside 0 … {n_points - 1}")
+    return array.astype(np.int32, copy=False)
+
+
+def _face_table(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Structured array: the corners (a fixed-length list property), the face's label and colours."""
+    from .mesh import majority_face_labels
+
+    table = np.empty(faces.shape[0], dtype=[("vertex_indices", "<i4", (3,)), ("label", "<i4"),
+                                            ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    per_face = majority_face_labels(faces, labels)
+    colours = label_colors(per_face)
+    table["vertex_indices"] = faces
+    table["label"] = per_face
+    table["red"], table["green"], table["blue"] = colours[:, 0], colours[:, 1], colours[:, 2]
+    return table
 
 
 def _vertex_table(points: np.ndarray, labels: np.ndarray, properties: np.ndarray | None) -> np.ndarray:

@@ -48,6 +48,15 @@ def test_curl_examples_run_as_documented(service, tmp_path: Path, doc: Path):
     vol, header = nrrd.read(str(tmp_path / "mode1.nrrd"), index_order="F")
     assert vol.ndim == 3 and "space origin" in header
     assert '"eigenvalues"' in proc.stdout
+    if doc.name == "service.md":  # the box's labelled mesh: its 12 triangles, as face-labels lists them
+        box = plyfile.PlyData.read(str(tmp_path / "box-2-regions.ply"))
+        corners = np.stack(box["face"]["vertex_indices"])
+        assert corners.shape == (12, 3) and corners.max() == 7 and box["vertex"].count > 1000
+        rows = (tmp_path / "box-faces.csv").read_text().splitlines()
+        assert rows[0] == "index,label" and [int(r.split(",")[1]) for r in rows[1:]] == list(box["face"]["label"])
+        vertex_labels = box["vertex"]["label"]
+        assert set(vertex_labels) == {0, 1} and all(
+            label in vertex_labels[row] for label, row in zip(box["face"]["label"], corners))
     if doc.name == "service.md":  # the list of the cloud's finished jobs starts with the one just made
         job_id = json.loads((tmp_path / "job.json").read_text())["id"]
         listed = json.loads((tmp_path / "jobs.json").read_text())

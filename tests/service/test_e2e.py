@@ -10,7 +10,7 @@ import nrrd
 import numpy as np
 import plyfile
 
-from volseg.io import cloud_id
+from volseg.io import cloud_id, read_cloud
 
 import volseg_test_live as live  # noqa: E402  (loaded by tests/service/conftest.py)
 
@@ -233,12 +233,15 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client):
         ("text/plain", f"600\n{rows}\n".encode(), "pts"),  # sniffed by its count line
         ("text/plain", f"{ptx_head}\n{rows}\n".encode(), "ptx"),  # by its two count lines
     ]
-    # one cloud, so one id; the view describes the cloud as first uploaded (PLY), so the reader shows in the id:
-    # a wrong one would refuse the body or read other points
-    for media, body, _ in bodies:
+    # one cloud, so one id - but an OBJ's and an STL's 200 triangles make them one mesh, another cloud; the
+    # view describes the cloud as first uploaded (PLY, then OBJ), so the reader shows in the id: a wrong one
+    # would refuse the body or read other points or faces
+    mesh_id = cloud_id(pts, mesh.faces)
+    for media, body, fmt in bodies:
         r = client.post("/v1/clouds", content=body, headers={"Content-Type": media})
         assert r.status_code == 201, (media, r.text)
-        assert r.json()["id"] == cloud_id(pts) and r.json()["format"] == "ply", media
+        expected = (mesh_id, "obj") if fmt in ("obj", "stl") else (cloud_id(pts), "ply")
+        assert (r.json()["id"], r.json()["format"]) == expected, media
     r = client.post("/v1/clouds", content=b"v 0 0 0\nv 1 0 0\nv zero 1 0\n", headers={"Content-Type": "model/obj"})
     assert r.status_code == 400 and r.json()["where"] == "line 3"
 
@@ -303,11 +306,44 @@ def test_a_cad_stl_is_segmented_on_its_faces_not_its_corners(client):
     assert live.matched_agreement(labels[blocks], (v["x"][blocks] > 0).astype(int)) > 0.99
     assert live.matched_agreement(labels[:corners][blocks[:corners]], (v["x"][:corners][blocks[:corners]] > 0)) == 1.0
 
+    # the labelled mesh: the STL's triangles over its corners, each with its corners' majority label
+    read = read_cloud(data, "stl")
+    ply = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/labels.ply").content))
+    faces = np.stack(ply["face"].data["vertex_indices"])
+    np.testing.assert_array_equal(faces, read.faces)
+    majority = [np.bincount(row).argmax() if len(set(row)) < 3 else row[0] for row in labels[faces]]
+    np.testing.assert_array_equal(ply["face"].data["label"], majority)
+    assert set(majority) == {0, 1}  # both blocks' faces
+    r = client.get(f"/v1/jobs/{job['id']}/face-labels")
+    assert r.status_code == 200 and r.json()["labels"] == majority
+    r = client.get(f"/v1/jobs/{job['id']}/face-labels?format=npy")
+    assert r.headers["content-disposition"] == f'attachment; filename="face-labels-{job["id"]}.npy"'
+    np.testing.assert_array_equal(np.load(io.BytesIO(r.content), allow_pickle=False), majority)
+    r = client.get(f"/v1/jobs/{job['id']}/face-labels?format=csv")
+    assert r.text.splitlines()[:2] == ["index,label", f"0,{majority[0]}"] and len(r.text.splitlines()) == 37
+    ascii_ply = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/labels.ply?encoding=ascii").content))
+    assert ascii_ply.text and list(ascii_ply["face"].data["label"]) == majority
+    import trimesh
+
+    labelled = trimesh.load(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/labels.ply").content), file_type="ply",
+                            process=False)
+    assert isinstance(labelled, trimesh.Trimesh) and len(labelled.faces) == 36
+
     r = client.post("/v1/clouds?mesh=vertices", files={"file": ("bracket.stl", data, "model/stl")})
     assert r.status_code == 201, r.text
     assert r.json()["points"] == corners and r.json()["mesh"] is None and r.json()["id"] != cloud["id"]
+    assert r.json()["id"] == cloud_id(read.points[:corners])
     r = client.post("/v1/clouds?mesh=faces", files={"file": ("bracket.stl", data, "model/stl")})
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "mesh"
+
+
+def test_a_point_clouds_job_has_no_face_labels(client, first_job):
+    jid = first_job["job"]["id"]
+    r = client.get(f"/v1/jobs/{jid}/face-labels")
+    assert r.status_code == 404 and r.json()["code"] == "no_faces", r.text
+    assert f"/v1/jobs/{jid}/labels" in r.json()["detail"]
+    ply = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{jid}/labels.ply").content))
+    assert [e.name for e in ply.elements] == ["vertex"] and ply.comments == ["volseg labelled point cloud"]
 
 
 def test_eigenvalues(client, first_job):

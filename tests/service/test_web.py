@@ -362,6 +362,7 @@ def test_download_button_yields_the_labelled_ply_of_the_api(session, client, tmp
     colours = np.stack([vertex["red"], vertex["green"], vertex["blue"]], axis=1)
     np.testing.assert_array_equal(colours, label_colors(labels))
     assert path.read_bytes() == client.get(f"/v1/jobs/{session.job_id}/labels.ply").content
+    assert pg.is_hidden("#dl-faces")  # a point cloud has no faces
     with pg.expect_download() as info:
         pg.click("#dl-csv")
     rows = Path(info.value.path()).read_text().splitlines()
@@ -555,6 +556,16 @@ def test_a_cad_stl_shows_its_vertices_and_the_points_added_on_its_faces(browser,
         assert p.page.inner_text("#cloud-points") == (
             f"{cloud['points']:,} ({corners:,} vertices + {added:,} added on the faces)")
         assert p.page.inner_text("#cloud-format") == "stl"
+        # a mesh's result offers its face labels too: the API's, one per triangle
+        job_id = p.run_job(path)
+        assert p.page.is_visible("#dl-faces")
+        assert p.page.get_attribute("#dl-faces", "href") == f"/v1/jobs/{job_id}/face-labels?format=csv"
+        with p.page.expect_download() as info:
+            p.page.click("#dl-faces")
+        rows = Path(info.value.path()).read_text().splitlines()
+        faces = client.get(f"/v1/jobs/{job_id}/face-labels").json()["labels"]
+        assert len(faces) == 36 and [int(r.split(",")[1]) for r in rows[1:]] == faces
+        assert info.value.suggested_filename == f"face-labels-{job_id}.csv"
         assert p.errors == [] and p.foreign() == []
     finally:
         p.close()

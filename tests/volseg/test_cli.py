@@ -271,6 +271,14 @@ def test_segment_adds_points_on_a_cad_meshs_faces_and_says_so(tmp_path):
     # the tube split across its length: each half its own label, the rims on either side
     assert abs(np.mean(v["label"][v["z"] > 0.3] == v["label"][v["z"] > 0.3][0]) - 1) < 0.02
     assert v["label"][np.argmax(v["z"])] != v["label"][np.argmin(v["z"])]
+    # the labelled mesh: the tube's 128 triangles, each with the label of (most of) its corners
+    face = plyfile.PlyData.read(str(out))["face"].data
+    corners = np.stack(face["vertex_indices"])
+    np.testing.assert_array_equal(corners, read_cloud(stl).faces)
+    rows = v["label"][corners]
+    np.testing.assert_array_equal(face["label"], np.where(rows[:, 1] == rows[:, 2], rows[:, 1], rows[:, 0]))
     r = _volseg("segment", str(stl), "-o", str(plain), "--regions", "2", "--k", "6", "--mesh", "vertices")
     assert r.returncode == 0, r.stderr
-    assert "points added" not in r.stdout and len(plyfile.PlyData.read(str(plain))["vertex"].data) == 66
+    rims = plyfile.PlyData.read(str(plain))
+    assert "points added" not in r.stdout and len(rims["vertex"].data) == 66
+    assert [e.name for e in rims.elements] == ["vertex"]

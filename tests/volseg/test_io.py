@@ -1259,6 +1259,37 @@ def test_every_mesh_format_adds_the_same_points_on_a_cad_box(file_type):
     np.testing.assert_allclose(np.min(np.array([1.0, 0.5, 0.5]) - np.abs(reference), axis=1), 0.0, atol=1e-12)
 
 
+@pytest.mark.parametrize("file_type", ["obj", "off", "ply", "ply_ascii"])
+def test_a_mesh_keeps_its_triangles_and_they_enter_its_id(file_type):
+    """The faces are the file's (the same in every format that keeps the vertex order), over the
+    vertices, and make the mesh another cloud than its vertices; without faces the id is unchanged."""
+    box = _cad_box()
+    data = _export(box, "ply", encoding="ascii") if file_type == "ply_ascii" else _export(box, file_type)
+    fmt = file_type.split("_")[0]
+    cloud = read_cloud(data, fmt)
+    assert cloud.faces.dtype == np.int32 and cloud.faces.flags.c_contiguous
+    np.testing.assert_array_equal(cloud.faces, box.faces)
+    np.testing.assert_array_equal(cloud.points[:8], box.vertices)
+    vertices = read_cloud(data, fmt, mesh="vertices")
+    assert vertices.faces is None and vertices.n_points == 8
+    plain_id = hashlib.sha256(np.asarray(box.vertices, dtype="<f8").tobytes()).hexdigest()
+    assert cloud_id(vertices.points) == cloud_id(vertices.points, None) == plain_id
+    assert cloud_id(vertices.points, np.empty((0, 3), dtype=np.int32)) == plain_id
+    mesh_id = cloud_id(cloud.points, cloud.faces)
+    assert mesh_id != cloud_id(cloud.points) and mesh_id != plain_id
+    assert mesh_id == cloud_id(cloud.points, cloud.faces.astype(np.int64))  # the index type does not matter
+    assert mesh_id != cloud_id(cloud.points, cloud.faces[:, [1, 2, 0]])  # the triangles' corners do
+    reference = read_cloud(_export(box, "off"), "off")
+    assert mesh_id == cloud_id(reference.points, reference.faces)
+
+
+def test_polygons_are_kept_as_their_fanned_triangles_and_damaged_faces_as_none():
+    text = b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nf 1 2 3 4\nf 1 2 5\n"
+    np.testing.assert_array_equal(read_cloud(text, "obj").faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4]])
+    damaged = read_cloud(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "obj")
+    assert damaged.faces is None and damaged.faces_unread
+
+
 def test_obj_faces_with_texture_and_normal_indices_negative_indices_and_a_quad():
     text = ("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n"
             "f -4/1/1 -3/1/1 -2//1 -1\n").encode()  # one quad, counted back from the last vertex

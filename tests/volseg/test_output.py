@@ -16,6 +16,7 @@ from volseg.io import read_cloud
 from volseg.output import (
     LABEL_PALETTE,
     UNLABELLED_COLOUR,
+    face_labels,
     label_colors,
     labelled_ply_bytes,
     labels_bytes,
@@ -189,6 +190,124 @@ def test_labelled_ply_reads_in_open3d(tmp_path):
     tensor = o3d.t.io.read_point_cloud(str(path))
     np.testing.assert_array_equal(tensor.point["label"].numpy().ravel(), labels)
     np.testing.assert_array_equal(tensor.point["intensity"].numpy().ravel(), table["intensity"])
+
+
+# --------------------------------------------------------------------------- labelled mesh
+
+# six points, the last one added on the faces (no face uses it); each face's label by hand
+MESH_POINTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1], [0.2, 0.2, 0]], dtype=np.float64)
+MESH_LABELS = np.array([0, 0, 1, 1, 2, 0])
+MESH_FACES = np.array([[0, 1, 2],   # 0 0 1: two corners share 0
+                       [2, 3, 0],   # 1 1 0: 1
+                       [0, 2, 4],   # 0 1 2: all differ, the first corner's 0
+                       [4, 2, 3],   # 2 1 1: the last two share 1
+                       [1, 4, 0]])  # 0 2 0: the first and the last share 0
+MESH_FACE_LABELS = np.array([0, 1, 0, 1, 0])
+
+
+def _random_mesh(n_points: int, n_faces: int):
+    points = RNG.normal(size=(n_points, 3))
+    return points, RNG.integers(0, 9, n_points), RNG.integers(0, n_points, (n_faces, 3))
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_labelled_mesh_ply_has_its_faces_with_the_corners_majority_label(binary):
+    ply = plyfile.PlyData.read(io.BytesIO(labelled_ply_bytes(MESH_POINTS, MESH_LABELS, binary=binary,
+                                                             faces=MESH_FACES)))
+    assert [e.name for e in ply.elements] == ["vertex", "face"] and ply.text == (not binary)
+    assert ply.comments == ["volseg labelled mesh"]
+    np.testing.assert_array_equal(ply["vertex"].data["label"], MESH_LABELS)
+    face = ply["face"].data
+    np.testing.assert_array_equal(np.stack(face["vertex_indices"]), MESH_FACES)
+    np.testing.assert_array_equal(face["label"], MESH_FACE_LABELS)
+    np.testing.assert_array_equal(np.stack([face["red"], face["green"], face["blue"]], axis=1),
+                                  OKABE_ITO[MESH_FACE_LABELS])
+    np.testing.assert_array_equal(face_labels(MESH_FACES, MESH_LABELS), MESH_FACE_LABELS)
+
+
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("with_faces", [True, False])
+def test_labelled_ply_is_written_as_plyfile_writes_it(binary, with_faces):
+    """Each element is written in one array operation; plyfile, reading the file back and writing
+    it row by row itself, gives the same bytes (floats, small and unsigned integers, negative labels)."""
+    points, labels, faces = _random_mesh(300, 2000)
+    labels[::7] = -1
+    table = _input_properties(300)
+    extra = np.empty(300, dtype=table.dtype.descr + [("count", "<u4"), ("weight", "<f8")])
+    for name in table.dtype.names:
+        extra[name] = table[name]
+    extra["count"], extra["weight"] = RNG.integers(0, 2**32, 300), RNG.normal(size=300) * 1e7
+    data = labelled_ply_bytes(points, labels, extra, binary=binary, faces=faces if with_faces else None)
+    buffer = io.BytesIO()
+    plyfile.PlyData.read(io.BytesIO(data)).write(buffer)
+    assert buffer.getvalue() == data
+    ply = plyfile.PlyData.read(io.BytesIO(data))
+    assert ply.text == (not binary) and ("face" in ply) == with_faces
+    np.testing.assert_array_equal(ply["vertex"].data["count"], extra["count"])
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_a_vertex_list_property_is_kept_beside_the_faces(binary):
+    table = np.empty(3, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("neighbours", "O")])
+    for k, axis in enumerate("xyz"):
+        table[axis] = np.arange(3) + k
+    table["neighbours"] = [np.array([1, 2], dtype="i4"), np.array([0], dtype="i4"), np.array([0, 1], dtype="i4")]
+    data = labelled_ply_bytes(_points_of(table), [0, 1, 1], table, binary=binary, faces=[[0, 1, 2]])
+    ply = plyfile.PlyData.read(io.BytesIO(data))
+    assert [list(v) for v in ply["vertex"].data["neighbours"]] == [[1, 2], [0], [0, 1]]
+    assert list(ply["face"].data["label"]) == [1] and list(ply["face"].data["vertex_indices"][0]) == [0, 1, 2]
+
+
+def test_labelled_mesh_ply_faces_get_their_corners_majority_label():
+    points, labels, faces = _random_mesh(300, 2000)
+    face = plyfile.PlyData.read(io.BytesIO(labelled_ply_bytes(points, labels, faces=faces)))["face"].data
+    np.testing.assert_array_equal(np.stack(face["vertex_indices"]), faces)
+    corners = labels[faces]
+    expected = [max(row, key=lambda v: (list(row).count(v), -list(row).index(v))) for row in corners]
+    np.testing.assert_array_equal(face["label"], expected)  # counted corner by corner
+
+
+def test_labelled_mesh_ply_reads_in_trimesh_as_a_mesh(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    path = tmp_path / "labelled.ply"
+    write_labelled_ply(path, MESH_POINTS, MESH_LABELS, faces=MESH_FACES)
+    mesh = trimesh.load(path, process=False)
+    assert isinstance(mesh, trimesh.Trimesh)
+    np.testing.assert_array_equal(mesh.faces, MESH_FACES)
+    np.testing.assert_array_equal(np.asarray(mesh.vertices), MESH_POINTS)
+    # trimesh shows the vertices' colours where a PLY has both; the faces' are in its raw table
+    np.testing.assert_array_equal(mesh.visual.vertex_colors[:, :3], OKABE_ITO[MESH_LABELS])
+    raw = mesh.metadata["_ply_raw"]["face"]["data"]
+    np.testing.assert_array_equal(raw["label"], MESH_FACE_LABELS)
+    np.testing.assert_array_equal(np.stack([raw["red"], raw["green"], raw["blue"]], axis=1),
+                                  OKABE_ITO[MESH_FACE_LABELS])
+
+
+def test_labelled_mesh_ply_reads_in_open3d(tmp_path):
+    try:
+        import open3d as o3d
+    except ImportError as exc:  # e.g. libusb missing on a minimal machine
+        pytest.skip(f"open3d not importable: {exc}")
+    points, labels, faces = _random_mesh(50, 80)
+    path = tmp_path / "labelled.ply"
+    write_labelled_ply(path, points, labels, faces=faces)
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    np.testing.assert_array_equal(np.asarray(mesh.triangles), faces)
+    np.testing.assert_array_equal(np.asarray(mesh.vertices), points)
+    np.testing.assert_array_equal(np.round(np.asarray(mesh.vertex_colors) * 255).astype(np.uint8),
+                                  label_colors(labels))
+
+
+def test_labelled_mesh_ply_refuses_faces_that_do_not_fit():
+    with pytest.raises(ValueError, match="outside 0 … 5"):
+        labelled_ply_bytes(MESH_POINTS, MESH_LABELS, faces=[[0, 1, 6]])
+    with pytest.raises(ValueError, match=r"\(F, 3\) integer array"):
+        labelled_ply_bytes(MESH_POINTS, MESH_LABELS, faces=[[0, 1, 2, 3]])
+    with pytest.raises(ValueError, match=r"\(F, 3\) integer array"):
+        labelled_ply_bytes(MESH_POINTS, MESH_LABELS, faces=[[0.0, 1.0, 2.0]])
+    empty = plyfile.PlyData.read(io.BytesIO(labelled_ply_bytes(MESH_POINTS, MESH_LABELS,
+                                                               faces=np.empty((0, 3), dtype=int))))
+    assert empty["face"].count == 0 and empty["vertex"].count == 6
 
 
 # --------------------------------------------------------------------------- label lists

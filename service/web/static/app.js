@@ -91,7 +91,7 @@
         : "No key set.";
     });
     // with a key, a link cannot carry it: download through fetch and a blob instead
-    for (const id of ["dl-ply", "dl-csv", "dl-npy", "dl-preview"]) {
+    for (const id of ["dl-ply", "dl-csv", "dl-npy", "dl-faces", "dl-preview"]) {
       $(id).addEventListener("click", async (e) => {
         if (!state.apiKey) return;
         e.preventDefault();
@@ -553,9 +553,13 @@
       });
       select.value = "labels";
       applyLabels();
-      for (const [id, suffix] of [["dl-ply", "labels.ply"], ["dl-csv", "labels?format=csv"], ["dl-npy", "labels?format=npy"]]) {
+      for (const [id, suffix] of [["dl-ply", "labels.ply"], ["dl-csv", "labels?format=csv"], ["dl-npy", "labels?format=npy"],
+        ["dl-faces", "face-labels?format=csv"]]) {
         $(id).href = `${base}/${suffix}`;
       }
+      // a mesh uploaded with its faces has a label per triangle too
+      const cloud = state.cloud && state.cloud.id === job.cloud_id ? state.cloud : null;
+      show($("dl-faces"), Boolean(cloud && cloud.mesh && cloud.mesh.triangles > 0));
       $("dl-preview").href = `${base}/preview.png?width=1200&height=900`;
       renderHistory();
     } catch (e) {
