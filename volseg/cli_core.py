@@ -363,13 +363,16 @@ def write_eigen_outputs(outdir: Path, dens, eig) -> None:
     save_result(outdir / _STATE / "eigen", eig)
 
 
-def _run_eigen_stages(a, reporter):
+def _run_eigen_stages(a, reporter, check_cloud=None):
+    """Read the input and compute its density and eigen stages; ``check_cloud(cloud)`` may refuse it first."""
     from .io import read_cloud
     from .pipeline import compute_density, compute_eigen
 
     t0 = time.perf_counter()
     cloud = read_cloud(a.input, mesh=a.mesh)
     t_read = time.perf_counter() - t0
+    if check_cloud is not None:
+        check_cloud(cloud)
     dens = compute_density(cloud.points, *_density_params(a), progress=reporter.stage("density"))
     eig = compute_eigen(dens, _eigen_params(a), progress=reporter.stage("eigensolve"))
     return cloud, dens, eig, t_read
@@ -407,32 +410,51 @@ def cmd_eigen(a) -> int:
     return 0
 
 
+def _label_format(option: str, path: str | None) -> str | None:
+    """The format of a labels file, from its suffix (None without the option)."""
+    from .output import LABEL_FORMATS
+
+    if not path:
+        return None
+    fmt = Path(path).suffix.lstrip(".").lower()
+    if fmt not in LABEL_FORMATS:
+        # the suffix picks the format: a labels.txt used to receive NPY bytes without a word
+        raise VolsegError(f"{option} {path}: the suffix picks the format, one of .npy, .json or .csv",
+                          code="bad_output")
+    return fmt
+
+
 def cmd_segment(a) -> int:
     from .io import read_cloud
-    from .output import LABEL_FORMATS, write_labelled_ply, write_labels
+    from .output import face_labels, write_labelled_ply, write_labels
     from .pipeline import DensityResult, EigenResult, compute_segmentation
 
     reporter = _Reporter(a.progress or sys.stderr.isatty())
     try:
         seg_params = segment_params(a)
-        label_format = Path(a.labels).suffix.lstrip(".").lower() if a.labels else None
-        if a.labels and label_format not in LABEL_FORMATS:
-            # the suffix picks the format: a labels.txt used to receive NPY bytes without a word
-            raise VolsegError(f"--labels {a.labels}: the suffix picks the format, one of .npy, .json or .csv",
-                              code="bad_output")
-        prepare_outputs(a.output, a.labels, folders=(a.eigen_out,) if a.eigen_out and not a.eigen_dir else ())
+        label_format, face_format = _label_format("--labels", a.labels), _label_format("--face-labels", a.face_labels)
+        prepare_outputs(a.output, a.labels, a.face_labels,
+                        folders=(a.eigen_out,) if a.eigen_out and not a.eigen_dir else ())
+
+        def check_cloud(cloud):
+            if a.face_labels and cloud.faces is None:
+                why = f"its faces could not be read: {cloud.faces_unread}" if cloud.faces_unread else (
+                    "it was read with --mesh vertices" if a.mesh == "vertices" else "it is a point cloud")
+                raise VolsegError(f"--face-labels {a.face_labels}: {a.input} has no faces ({why})", code="bad_output")
+
         if a.eigen_dir:
             state = Path(a.eigen_dir) / _STATE
             t0 = time.perf_counter()
             cloud = read_cloud(a.input, mesh=a.mesh)
             t_read = time.perf_counter() - t0
+            check_cloud(cloud)
             dens = load_result(state / "density", DensityResult)
             eig = load_result(state / "eigen", EigenResult)
             if dens.n_input != cloud.points.shape[0]:
                 raise VolsegError(f"{a.eigen_dir} was computed for {dens.n_input} points, the input has "
                                   f"{cloud.points.shape[0]}", code="mismatch")
         else:
-            cloud, dens, eig, t_read = _run_eigen_stages(a, reporter)
+            cloud, dens, eig, t_read = _run_eigen_stages(a, reporter, check_cloud)
         explicit = seg_params.effective_modes
         if explicit and max(explicit) >= eig.k:
             raise VolsegError(f"modes {explicit} need k > {max(explicit)} "
@@ -443,6 +465,8 @@ def cmd_segment(a) -> int:
                                faces=cloud.faces)
             if a.labels:
                 write_labels(a.labels, seg.labels, label_format)
+            if a.face_labels:
+                write_labels(a.face_labels, face_labels(cloud.faces, seg.labels), face_format)
             if a.eigen_out and not a.eigen_dir:
                 write_eigen_outputs(Path(a.eigen_out), dens, eig)
         except OSError as exc:  # the disk filled up, a name in the way
@@ -540,6 +564,9 @@ def register(sub) -> None:
                    help="labelled PLY to write (of a mesh read with its faces, the labelled mesh)")
     p.add_argument("--labels", default=None, metavar="OUT.npy",
                    help="also write the labels; the suffix picks the format: .npy, .json or .csv")
+    p.add_argument("--face-labels", default=None, metavar="OUT.csv",
+                   help="also write a mesh's face labels (the label most of a triangle's corners have, in the "
+                        "file's face order); the suffix picks the format: .npy, .json or .csv")
     p.add_argument("--eigen-dir", default=None, help="reuse the output directory of an earlier `volseg eigen`")
     p.add_argument("--eigen-out", default=None, help="also write the eigen outputs to this directory")
     p.add_argument("--ascii", action="store_true", help="ASCII PLY instead of binary little-endian")

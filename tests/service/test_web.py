@@ -556,6 +556,13 @@ def test_a_cad_stl_shows_its_vertices_and_the_points_added_on_its_faces(browser,
         assert p.page.inner_text("#cloud-points") == (
             f"{cloud['points']:,} ({corners:,} vertices + {added:,} added on the faces)")
         assert p.page.inner_text("#cloud-format") == "stl"
+        # its vertices alone, and back: the option uploads the file again, as ?mesh=vertices / auto
+        with p.page.expect_response(lambda r: "/v1/clouds?mesh=vertices" in r.url and r.status == 201):
+            p.page.check("#mesh-vertices")
+        p.page.wait_for_function("document.getElementById('cloud-points').textContent === '24'")
+        with p.page.expect_response(lambda r: "/v1/clouds?mesh=auto" in r.url and r.status == 201):
+            p.page.uncheck("#mesh-vertices")
+        p.page.wait_for_function("document.getElementById('cloud-points').textContent.includes('added on the faces')")
         # a mesh's result offers its face labels too: the API's, one per triangle
         job_id = p.run_job(path)
         assert p.page.is_visible("#dl-faces")

@@ -262,7 +262,8 @@ def test_segment_adds_points_on_a_cad_meshs_faces_and_says_so(tmp_path):
     stl = tmp_path / "tube.stl"
     tube.export(stl)
     out, plain = tmp_path / "tube.ply", tmp_path / "rims.ply"
-    r = _volseg("segment", str(stl), "-o", str(out), "--regions", "2", "--k", "6")
+    r = _volseg("segment", str(stl), "-o", str(out), "--regions", "2", "--k", "6",
+                "--face-labels", str(tmp_path / "faces.csv"))
     assert r.returncode == 0, r.stderr
     v = plyfile.PlyData.read(str(out))["vertex"].data
     added = int(v["sampled"].sum())
@@ -277,6 +278,15 @@ def test_segment_adds_points_on_a_cad_meshs_faces_and_says_so(tmp_path):
     np.testing.assert_array_equal(corners, read_cloud(stl).faces)
     rows = v["label"][corners]
     np.testing.assert_array_equal(face["label"], np.where(rows[:, 1] == rows[:, 2], rows[:, 1], rows[:, 0]))
+    listed = (tmp_path / "faces.csv").read_text().splitlines()
+    assert listed[0] == "index,label" and [int(row.split(",")[1]) for row in listed[1:]] == list(face["label"])
+    # face labels of no faces: refused after reading, before any stage
+    for source, mesh, why in ((stl, "vertices", "it was read with --mesh vertices"),
+                              (SAMPLE, "auto", "it is a point cloud")):
+        r = _volseg("segment", str(source), "-o", str(tmp_path / "no.ply"), "--mesh", mesh,
+                    "--face-labels", str(tmp_path / "no.csv"))
+        assert r.returncode == 2 and f"has no faces ({why})" in r.stderr, r.stderr
+        assert r.stdout == "" and not (tmp_path / "no.ply").exists() and not (tmp_path / "no.csv").exists()
     r = _volseg("segment", str(stl), "-o", str(plain), "--regions", "2", "--k", "6", "--mesh", "vertices")
     assert r.returncode == 0, r.stderr
     rims = plyfile.PlyData.read(str(plain))

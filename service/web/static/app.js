@@ -2,7 +2,7 @@
  * The volseg page: upload a cloud, run a job, watch its stages, look at the parts in
  * 3-D, download the results — through the public API only:
  *
- *   POST /v1/clouds                        upload (multipart field `file`)
+ *   POST /v1/clouds?mesh=auto|vertices     upload (multipart field `file`)
  *   POST /v1/jobs                          {cloud_id, spec}
  *   GET  /v1/jobs/{id}                     polled while the job runs (?job=<id> in the
  *                                          page's address opens that job; GET /v1/clouds/{id})
@@ -11,6 +11,7 @@
  *   GET  /v1/jobs/{id}/points.bin?mode=k   an eigenfunction's values (recolouring)
  *   GET  /v1/jobs/{id}/eigenvalues         the modes offered for colouring
  *   GET  /v1/jobs/{id}/labels.ply, /labels?format=csv|npy, /preview.png   downloads
+ *   GET  /v1/jobs/{id}/face-labels?format=csv                       (of a mesh)
  *
  * plus /ui/palette.json: the labelled PLY's palette and the diverging map, the same
  * colours preview.png uses.  `?renderer=2d` in the page's URL forces the canvas
@@ -35,6 +36,7 @@
     runs: [],             // jobs on this cloud, oldest first
     pollTimer: null,
     apiKey: null,         // only when the server has API keys on (it answered 401)
+    file: null,           // the last file chosen, uploaded again when the mesh option changes
     colourRequest: 0,
   };
 
@@ -216,8 +218,11 @@
     $("run").disabled = true;
     const body = new FormData();
     body.append("file", file, file.name);
+    state.file = file;
+    // a mesh's vertices alone, or (the default) with points added on its faces where they leave gaps
+    const mesh = $("mesh-vertices").checked ? "vertices" : "auto";
     try {
-      const cloud = await getJSON("/v1/clouds", { method: "POST", body });
+      const cloud = await getJSON(`/v1/clouds?mesh=${mesh}`, { method: "POST", body });
       setCloud(cloud, file.name);
       status.textContent = "Cloud ready: choose the settings and press Segment.";
       status.className = "status ok";
@@ -278,6 +283,7 @@
       const f = e.dataTransfer && e.dataTransfer.files[0];
       if (f) upload(f);
     });
+    $("mesh-vertices").addEventListener("change", () => { if (state.file) upload(state.file); });
     // a file dropped outside the box must not make the browser leave the page
     window.addEventListener("dragover", (e) => e.preventDefault());
     window.addEventListener("drop", (e) => e.preventDefault());
