@@ -578,6 +578,31 @@ def test_a_cad_stl_shows_its_vertices_and_the_points_added_on_its_faces(browser,
         p.close()
 
 
+def test_a_slow_earlier_upload_does_not_overwrite_a_later_one(browser, service, tmp_path):
+    """The mesh option changed while the first upload was on its way: the page shows the second."""
+    data, corners = live.cad_dumbbell_stl()
+    path = tmp_path / "bracket.stl"
+    path.write_bytes(data)
+    p = Page(browser, service).open()
+    held = []
+    try:
+        p.page.route("**/v1/clouds?mesh=auto", lambda route: held.append(route))
+        p.page.set_input_files("#file", str(path))
+        p.page.wait_for_function("document.getElementById('cloud-status').textContent.startsWith('Uploading')")
+        with p.page.expect_response(lambda r: "/v1/clouds?mesh=vertices" in r.url and r.status == 201):
+            p.page.check("#mesh-vertices")
+        p.page.wait_for_function("document.getElementById('cloud-points').textContent === '24'")
+        assert len(held) == 1
+        with p.page.expect_response(lambda r: "/v1/clouds?mesh=auto" in r.url and r.status == 201):
+            held[0].continue_()
+        p.settle()
+        assert p.page.inner_text("#cloud-points") == f"{corners}"
+        assert p.page.inner_text("#cloud-status") == "Cloud ready: choose the settings and press Segment."
+        assert p.errors == [] and p.foreign() == []
+    finally:
+        p.close()
+
+
 def test_an_unreadable_file_gets_a_clear_message(browser, service, tmp_path):
     bad = tmp_path / "broken.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")

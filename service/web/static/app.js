@@ -37,6 +37,7 @@
     pollTimer: null,
     apiKey: null,         // only when the server has API keys on (it answered 401)
     file: null,           // the last file chosen, uploaded again when the mesh option changes
+    uploads: 0,           // uploads started, so that a slower earlier one cannot overwrite a later one
     colourRequest: 0,
   };
 
@@ -219,14 +220,17 @@
     const body = new FormData();
     body.append("file", file, file.name);
     state.file = file;
+    const seq = ++state.uploads; // only the latest upload's answer counts (the mesh option changed meanwhile)
     // a mesh's vertices alone, or (the default) with points added on its faces where they leave gaps
     const mesh = $("mesh-vertices").checked ? "vertices" : "auto";
     try {
       const cloud = await getJSON(`/v1/clouds?mesh=${mesh}`, { method: "POST", body });
+      if (seq !== state.uploads) return;
       setCloud(cloud, file.name);
       status.textContent = "Cloud ready: choose the settings and press Segment.";
       status.className = "status ok";
     } catch (e) {
+      if (seq !== state.uploads) return;
       status.textContent = "";
       showError(errBox, `${file.name} could not be read:`, e);
       state.cloud = null;
