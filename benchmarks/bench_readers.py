@@ -10,7 +10,9 @@ vertex once), pypcd4, laspy, pye57; PTS and PTX by numpy's savetxt — and read 
 fastest of ``--repeat`` reads.  LAZ and E57 include starting their decoder's child process
 (see ``volseg/_decoder_child.py``).  With ``--mesh auto`` (the default, as an upload) OBJ and STL
 are read with their faces, which are checked for gaps in the sampling (none here: every vertex is
-on the sphere, 10⁶ of them); ``--mesh vertices`` reads the vertices alone.
+on the sphere, 10⁶ of them); ``--mesh vertices`` reads the vertices alone.  The three *quads* rows
+are meshes of N/4 quads of distinct corners (plyfile's PLY, numpy's OFF and OBJ text), fanned into
+triangles as they are read.
 """
 
 from __future__ import annotations
@@ -64,6 +66,40 @@ def _obj(points, intensity) -> bytes:
 
 def _stl(points, intensity) -> bytes:
     return _mesh(points).export(file_type="stl")
+
+
+def _quads(points) -> np.ndarray:
+    n = len(points) // 4 * 4
+    return np.arange(n).reshape(-1, 4)
+
+
+def _ply_quads(points, intensity) -> bytes:
+    import plyfile
+
+    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    face = np.empty(len(_quads(points)), dtype=[("vertex_indices", "<i4", (4,))])
+    face["vertex_indices"] = _quads(points)
+    out = io.BytesIO()
+    elements = [plyfile.PlyElement.describe(vertex, "vertex"), plyfile.PlyElement.describe(face, "face")]
+    plyfile.PlyData(elements).write(out)
+    return out.getvalue()
+
+
+def _off_quads(points, intensity) -> bytes:
+    quads = _quads(points)
+    out = io.BytesIO()
+    out.write(f"OFF\n{len(points)} {len(quads)} 0\n".encode())
+    np.savetxt(out, points, fmt="%.4f")
+    np.savetxt(out, np.c_[np.full(len(quads), 4), quads], fmt="%d")
+    return out.getvalue()
+
+
+def _obj_quads(points, intensity) -> bytes:
+    out = io.BytesIO()
+    np.savetxt(out, points, fmt="v %.4f %.4f %.4f")
+    np.savetxt(out, _quads(points) + 1, fmt="f %d %d %d %d")
+    return out.getvalue()
 
 
 def _pcd(encoding):
@@ -125,7 +161,8 @@ def _ptx(points, intensity) -> bytes:
 
 WRITERS = {
     "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
-    "stl (binary)": (_stl, "stl"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
+    "stl (binary)": (_stl, "stl"), "ply (binary, quads)": (_ply_quads, "ply"), "off (quads)": (_off_quads, "off"),
+    "obj (quads)": (_obj_quads, "obj"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
     "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
     "laz": (_las(True), "laz"), "e57": (_e57, "e57"), "pts": (_pts, "pts"), "ptx": (_ptx, "ptx"),
 }

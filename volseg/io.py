@@ -1365,9 +1365,9 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
     if not lists:
         raise ParseError("the PLY's face element has no list of vertex indices", where="header")
     name = "vertex_indices" if "vertex_indices" in lists else "vertex_index" if "vertex_index" in lists else lists[0]
-    triangles = _ply_plain_triangles(header, data, body_offset, header.elements.index(face))
-    if triangles is not None:
-        return _checked_faces(triangles, n_vertices, lambda k: f"face {k}")
+    polygons = _ply_uniform_polygons(header, data, body_offset, header.elements.index(face))
+    if polygons is not None:
+        return _checked_faces(polygons, n_vertices, lambda k: f"face {k}")
     try:
         ply = plyfile.PlyData.read(io.BytesIO(data))
         polygons = ply["face"].data[name]
@@ -1377,10 +1377,10 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
                           lambda k: f"face {k}")
 
 
-def _ply_plain_triangles(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int) -> np.ndarray | None:
-    """The fast path of :func:`_ply_faces`: a face element of one list property whose every row is a
-    triangle, read as one array (plyfile reads lists row by row: 1 s for the horse's 97k faces);
-    None for any other layout (the general path)."""
+def _ply_uniform_polygons(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int) -> np.ndarray | None:
+    """The fast path of :func:`_ply_faces`: a face element of one list property whose every row has
+    the first row's number k ≥ 3 of corners (triangles, or quads), read as one (F, k) array (plyfile
+    reads lists row by row: 1 s for the horse's 97k faces); None for any other layout (the general path)."""
     face = header.elements[fi]
     if len(face.properties) != 1 or any(_has_list(e) for e in header.elements[:fi]):
         return None
@@ -1390,20 +1390,26 @@ def _ply_plain_triangles(header: plyfile.PlyData, data: bytes, body_offset: int,
         rows = lines[first:first + face.count]
         if len(rows) != face.count:
             return None
-        try:
+        try:  # rows of unequal length raise; so do rows that are no integers
             table = np.loadtxt(rows, dtype=np.int64, comments=None, ndmin=2)
         except ValueError:
             return None
-        return table[:, 1:] if table.shape[1] == 4 and np.all(table[:, 0] == 3) else None
+        k = table.shape[1] - 1
+        return table[:, 1:] if k >= 3 and np.all(table[:, 0] == k) else None
     order = header.byte_order
     offset = body_offset + sum(e.count * e.dtype(order).itemsize for e in header.elements[:fi])
     count_type, index_type = face.properties[0].list_dtype(order)
-    dtype = np.dtype([("n", count_type), ("i", index_type, (3,))])
+    if len(data) - offset < np.dtype(count_type).itemsize:
+        return None
+    k = int(np.frombuffer(data, dtype=count_type, count=1, offset=offset)[0])
+    if k < 3:
+        return None
+    dtype = np.dtype([("n", count_type), ("i", index_type, (k,))])
     if len(data) - offset < face.count * dtype.itemsize:
         return None
     table = np.frombuffer(data, dtype=dtype, count=face.count, offset=offset)
-    # a polygon of another size puts the rows out of step, and some count is then not 3
-    return table["i"].astype(np.int64) if np.all(table["n"] == 3) else None
+    # a polygon of another size puts the rows out of step, and some count is then not k
+    return table["i"].astype(np.int64) if np.all(table["n"] == k) else None
 
 
 def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: int) -> np.ndarray | None:
@@ -1416,11 +1422,13 @@ def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: 
     if not face_lines:
         return None
     lines = [number for number, _ in face_lines]
-    try:  # the fast path: every face a triangle "3 i j k" (any colour after it is left out)
-        table = np.loadtxt([c for _, c in face_lines], dtype=np.int64, usecols=(0, 1, 2, 3), comments=None,
-                           ndmin=2)
-        if table.shape[0] and np.all(table[:, 0] == 3):
-            return _checked_faces(table[:, 1:], n_vertices, lambda k: f"line {lines[k]}")
+    try:  # the fast path: every face "k i1 … ik" with the first one's k ≥ 3 (any colour after it left out)
+        corners = int(face_lines[0][1].split(None, 1)[0])
+        if corners >= 3:
+            table = np.loadtxt([c for _, c in face_lines], dtype=np.int64, usecols=range(corners + 1),
+                               comments=None, ndmin=2)
+            if np.all(table[:, 0] == corners):
+                return _checked_faces(table[:, 1:], n_vertices, lambda k: f"line {lines[k]}")
     except ValueError:
         pass
     polygons = []
@@ -1467,9 +1475,9 @@ def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndar
 
 
 def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
-    """The fast path of :func:`_obj_faces`: every face ``f i j k`` of three positive indices (each
-    perhaps with its ``/vt/vn``), read at once; None when some face has more corners or relative
-    indices (the general path)."""
+    """The fast path of :func:`_obj_faces`: every face ``f i j k …`` of as many positive indices as
+    the others (each perhaps with its ``/vt/vn``: triangles, or quads), read at once and fanned; None
+    when faces have different numbers of corners or relative indices (the general path)."""
     faces = [content[1:] for _, content in lines if content[:2] in ("f ", "f\t")]
     if not faces:
         return np.empty((0, 3), dtype=np.int64)
@@ -1481,9 +1489,9 @@ def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.nd
         table = np.loadtxt(faces, dtype=np.int64, comments=None, ndmin=2)
     except ValueError:
         return None
-    if table.shape[1] != 3 or table.min() < 1 or table.max() > n_vertices:
+    if table.shape[1] < 3 or table.min() < 1 or table.max() > n_vertices:
         return None  # the general path says which face is wrong
-    return table - 1
+    return fan_triangles(table - 1)
 
 
 def _checked_faces(polygons: list[np.ndarray] | np.ndarray, n_vertices: int, where: RowWhere) -> np.ndarray:

@@ -178,9 +178,15 @@ def fan_triangles(polygons: list[np.ndarray] | np.ndarray) -> np.ndarray:
     Polygons with fewer than three corners give no triangle.
     """
     if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
-        if polygons.shape[1] == 3:
-            return polygons.astype(np.int64, copy=False)
-        polygons = list(polygons)
+        # polygons of one size k, at once: the k - 2 triangles of each polygon in a row, polygon after polygon
+        k = polygons.shape[1]
+        if k < 3:
+            return np.empty((0, 3), dtype=np.int64)
+        polygons = polygons.astype(np.int64, copy=False)
+        if k == 3:
+            return polygons
+        first = np.broadcast_to(polygons[:, :1], (polygons.shape[0], k - 2))
+        return np.stack([first, polygons[:, 1:-1], polygons[:, 2:]], axis=2).reshape(-1, 3)
     triangles = [np.stack([np.full(len(p) - 2, p[0]), p[1:-1], p[2:]], axis=1)
                  for p in polygons if len(p) >= 3]
     if not triangles:

@@ -1323,6 +1323,52 @@ def test_damaged_faces_leave_the_cloud_its_vertices_and_say_where(fmt, data, mes
     assert message in cloud.faces_unread and where in cloud.faces_unread
 
 
+def _quad_grid(n: int = 6):
+    """An n × n grid of unit quads in the plane z = 0 (a CAD panel), the vertices row by row."""
+    xs, ys = np.meshgrid(np.arange(n + 1.0), np.arange(n + 1.0))
+    points = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    corner = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
+    quads = np.stack([corner, corner + 1, corner + n + 2, corner + n + 1], axis=1)
+    return points, quads
+
+
+def _quad_file(points: np.ndarray, quads: np.ndarray, fmt: str) -> bytes:
+    if fmt in ("ply", "ply_ascii"):
+        return _ply_bytes(_vertex_table(points), text=fmt == "ply_ascii", faces=quads)
+    if fmt == "off":
+        return ("OFF\n%d %d 0\n" % (len(points), len(quads)) + "".join("%g %g %g\n" % tuple(p) for p in points)
+                + "".join("4 %d %d %d %d 255 0 0\n" % tuple(q) for q in quads)).encode()  # with a colour each
+    return ("".join("v %g %g %g\n" % tuple(p) for p in points)
+            + "".join("f %d/1 %d/1 %d/1 %d/1\n" % tuple(q + 1) for q in quads)).encode()
+
+
+@pytest.mark.parametrize("fmt", ["ply", "ply_ascii", "off", "obj"])
+def test_quads_are_read_at_once_and_fanned_from_their_first_corner(fmt):
+    points, quads = _quad_grid()
+    cloud = read_cloud(_quad_file(points, quads, fmt), fmt.split("_")[0])
+    fanned = np.concatenate([[[a, b, c], [a, c, d]] for a, b, c, d in quads])
+    np.testing.assert_array_equal(cloud.faces, fanned)
+    assert cloud.triangles == 72 and cloud.faces_unread is None
+    # a quad whose last corner is no vertex: named, and the cloud keeps its vertices
+    damaged = quads.copy()
+    damaged[5, 3] = len(points)
+    cloud = read_cloud(_quad_file(points, damaged, fmt), fmt.split("_")[0])
+    named = "face 5 refers to vertex 50 of 49" if fmt == "obj" else "face 5 refers to vertex 49"
+    assert cloud.faces is None and cloud.n_points == 49 and named in cloud.faces_unread, cloud.faces_unread
+
+
+@pytest.mark.parametrize("fmt", ["off", "obj"])
+def test_a_triangle_among_quads_takes_the_general_path(fmt):
+    points, quads = _quad_grid(2)
+    text = _quad_file(points, quads, fmt).decode()
+    if fmt == "off":
+        text = text.replace("OFF\n9 4 0", "OFF\n9 5 0") + "3 0 1 4\n"
+    else:
+        text += "f 1 2 5\n"
+    fanned = np.concatenate([[[a, b, c], [a, c, d]] for a, b, c, d in quads] + [[[0, 1, 4]]])
+    np.testing.assert_array_equal(read_cloud(text.encode(), fmt).faces, fanned)
+
+
 @pytest.mark.parametrize("text", [False, True])
 def test_ply_polygons_of_several_sizes_are_fanned(text):
     """A quad and a triangle: not the one-array path of triangles, plyfile's row-by-row one."""

@@ -100,6 +100,11 @@ def test_fan_triangles():
                                   [[0, 1, 2], [0, 2, 3], [4, 5, 6]])
     assert fan_triangles([np.array([0, 1])]).shape == (0, 3)
     np.testing.assert_array_equal(fan_triangles(np.array([[0, 1, 2]])), [[0, 1, 2]])
+    # polygons of one size as an array: each polygon's fan in a row, as the list gives it
+    pentagons = np.random.default_rng(3).integers(0, 100, (50, 5))
+    np.testing.assert_array_equal(fan_triangles(pentagons), fan_triangles(list(pentagons)))
+    np.testing.assert_array_equal(fan_triangles(np.array([[0, 1, 2, 3]])), [[0, 1, 2], [0, 2, 3]])
+    assert fan_triangles(np.empty((4, 2), dtype=int)).shape == (0, 3)
 
 
 def test_of_the_psb_meshes_only_the_sparsely_meshed_four_get_samples(shared_data):
@@ -110,7 +115,8 @@ def test_of_the_psb_meshes_only_the_sparsely_meshed_four_get_samples(shared_data
     from volseg.mesh import read_off_mesh
 
     psb = shared_data / "psb"
-    ids = [row["model_id"] for row in csv.DictReader(open(psb / "models.csv"))]
+    with open(psb / "models.csv", newline="") as fh:
+        ids = [row["model_id"] for row in csv.DictReader(fh)]
     shares = {}
     for model in ids:
         mesh = read_off_mesh(psb / "off" / f"{model}.off")
