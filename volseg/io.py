@@ -239,7 +239,7 @@ def read_cloud(
     except MemoryError as exc:
         raise LimitExceeded(f"not enough memory to read this {fmt.upper()} input") from exc
     except Exception as exc:  # the promise is that no library exception escapes
-        raise ParseError(f"could not read the input as {fmt.upper()}: {exc}") from exc
+        raise ParseError(f"could not read the input as {fmt.upper()}: {_library_text(exc)}") from exc
     if points.shape[0] == 0:
         raise DegenerateInput(f"the {fmt.upper()} input contains no points", where="file")
     _check_finite(points, row_where)
@@ -544,7 +544,7 @@ def _locate_ascii_vertex_error(vertex, vertex_lines, line_of, exc: Exception) ->
             except ValueError:
                 return ParseError(f"vertex {k}: cannot read {field.decode(errors='replace')!r} as "
                                   f"{prop.val_dtype} for property {prop.name}", where=f"line {line_of(k)}")
-    return ParseError(f"malformed PLY vertex data: {exc}", where="vertex data")
+    return ParseError(f"malformed PLY vertex data: {_library_text(exc)}", where="vertex data")
 
 
 def _read_ply_ascii_with_plyfile(vertex, vertex_lines, line_of) -> np.ndarray:
@@ -710,7 +710,7 @@ def _locate_text_error(lines, contents, delimiter, n_columns, exc: Exception) ->
         for column, field in enumerate(fields):
             if not _is_number(field):
                 return ParseError(f"cannot read {field!r} as a number (column {column + 1})", where=f"line {number}")
-    return ParseError(f"malformed numeric columns: {exc}", where="file")
+    return ParseError(f"malformed numeric columns: {_library_text(exc)}", where="file")
 
 
 def _property_names(names: list[str] | None, n_columns: int) -> list[str]:
@@ -819,7 +819,7 @@ def _locate_vertex_error(vertex_lines, exc: Exception, fmt: str, form: str = "x 
         for field in fields[:3]:
             if not _is_number(field):
                 return ParseError(f"vertex {k}: cannot read {field!r} as a number", where=f"line {number}")
-    return ParseError(f"malformed {fmt} vertex data: {exc}", where="file")
+    return ParseError(f"malformed {fmt} vertex data: {_library_text(exc)}", where="file")
 
 
 # --------------------------------------------------------------------------- NPY
@@ -868,7 +868,7 @@ def _npy_header(stream: io.BytesIO) -> tuple[tuple[int, ...], np.dtype, int]:
     except VolsegError:
         raise
     except Exception as exc:
-        raise ParseError(f"invalid NPY header: {exc}", where="header") from exc
+        raise ParseError(f"invalid NPY header: {_library_text(exc)}", where="header") from exc
     return tuple(int(v) for v in shape), dtype, stream.tell()
 
 
@@ -960,7 +960,7 @@ def _stl_ascii_corners(data: bytes) -> tuple[np.ndarray, np.ndarray]:
             if len(fields) != 3 or not all(_is_number(f) for f in fields):
                 raise ParseError(f"expected 'vertex x y z', found {content.strip()[:60]!r}",
                                  where=f"line {number}") from exc
-        raise ParseError(f"malformed ASCII STL vertex data: {exc}", where="file") from exc
+        raise ParseError(f"malformed ASCII STL vertex data: {_library_text(exc)}", where="file") from exc
     if corners.shape[1] != 3:
         raise ParseError(f"expected 'vertex x y z', found {corners.shape[1]} values",
                          where=f"line {corner_lines[0][0]}")
@@ -1074,7 +1074,7 @@ def _locate_pcd_ascii_error(data: bytes, body_offset: int, dtype: np.dtype, exc:
         for field in fields:
             if not _is_number(field):
                 return ParseError(f"cannot read {field!r} as a number", where=f"line {number}")
-    return ParseError(f"malformed PCD ASCII data: {exc}", where="data")
+    return ParseError(f"malformed PCD ASCII data: {_library_text(exc)}", where="data")
 
 
 def _scalar_fields(table: np.ndarray) -> np.ndarray:
@@ -1083,8 +1083,19 @@ def _scalar_fields(table: np.ndarray) -> np.ndarray:
                         if table.dtype[n].shape == () and re.fullmatch(r"[A-Za-z_]\w*", n)}, table.shape[0])
 
 
+def _library_text(exc: Exception) -> str:
+    """A library exception's text for a message, without the memory addresses some put in it
+    (numpy's literal_eval errors: ``<ast.Dict object at 0x7f…>``), so that the same input gets
+    the same message every time."""
+    return _OBJECT_ADDRESS.sub(" object", str(exc))
+
+
+_OBJECT_ADDRESS = re.compile(r" object at 0x[0-9a-fA-F]+")
+
+
 def _first_line(exc: Exception) -> str:
-    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    text = _library_text(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 # --------------------------------------------------------------------------- LAS / LAZ

@@ -1283,6 +1283,21 @@ def test_a_mesh_keeps_its_triangles_and_they_enter_its_id(file_type):
     assert mesh_id == cloud_id(reference.points, reference.faces)
 
 
+def test_a_library_message_carries_no_memory_address():
+    """numpy's literal_eval error names an AST node with its address; the message leaves it out, so the
+    same file gets the same message every time."""
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (3, 3), 'x': f(1)}"
+    header += b" " * (63 - (10 + len(header)) % 64) + b"\n"
+    data = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(72)
+    messages = set()
+    for _ in range(2):
+        with pytest.raises(ParseError) as info:
+            read_cloud(data, "npy")
+        messages.add(info.value.message)
+    (message,) = messages
+    assert message.startswith("invalid NPY header: ") and "<ast.Call object>" in message and " at 0x" not in message
+
+
 def test_polygons_are_kept_as_their_fanned_triangles_and_damaged_faces_as_none():
     text = b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nf 1 2 3 4\nf 1 2 5\n"
     np.testing.assert_array_equal(read_cloud(text, "obj").faces, [[0, 1, 2], [0, 2, 3], [0, 1, 4]])
