@@ -885,6 +885,9 @@ def _read_obj(data: bytes, max_points: int | None):
     if not vertex_lines:  # refused by read_cloud as no points
         return _as_points(np.empty((0, 3))), None, lambda i: "file", None
     try:
+        if any(not rest.strip() for _, rest in vertex_lines):
+            # a bare "v": loadtxt would skip it as a blank row, and every later row's line number be one off
+            raise ValueError("a vertex line without coordinates")
         table = np.loadtxt([rest for _, rest in vertex_lines], dtype=np.float64, usecols=(0, 1, 2), comments=None,
                            ndmin=2)
     except ValueError as exc:

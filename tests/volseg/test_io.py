@@ -1283,6 +1283,15 @@ def test_a_mesh_keeps_its_triangles_and_they_enter_its_id(file_type):
     assert mesh_id == cloud_id(reference.points, reference.faces)
 
 
+def test_a_bare_obj_vertex_line_is_named_not_skipped():
+    with pytest.raises(ParseError) as info:
+        read_cloud(b"v 0 0 0\nv\nv 1 0 0\nv 0 1 0\n", "obj")
+    assert info.value.where == "line 2" and "vertex 1: expected 'v x y z', found 0 values" in info.value.message
+    with pytest.raises(InputError) as info:  # the line numbers of the rows after it stay right
+        read_cloud(b"v 0 0 0\nv 1 0 0\nv nan 0 0\n", "obj")
+    assert info.value.where == "line 3"
+
+
 def test_a_library_message_carries_no_memory_address():
     """numpy's literal_eval error names an AST node with its address; the message leaves it out, so the
     same file gets the same message every time."""
