@@ -101,6 +101,8 @@ class BodyLimitMiddleware:
 _JOB_LINKS = {
     "GetJob": "get_job",
     "GetLabels": "get_labels",
+    "GetFaceLabels": "get_face_labels",
+    "GetSegmentation": "get_segmentation",
     "GetLabelledPly": "get_labels_ply",
     "GetEigenvalues": "get_eigenvalues",
     "GetEigenfunction": "get_eigenfunction",

@@ -337,6 +337,17 @@ def test_a_cad_stl_is_segmented_on_its_faces_not_its_corners(client):
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "mesh"
 
 
+def test_every_operation_on_a_job_is_linked_from_its_submission(client):
+    """OpenAPI links from POST /v1/jobs's 202 to every operation that takes a job_id (the stateful fuzz
+    follows them; an endpoint left out would not be reached)."""
+    schema = client.get("/openapi.json").json()
+    on_a_job = {op["operationId"] for path, ops in schema["paths"].items() if "{job_id}" in path
+                for op in ops.values()}
+    links = schema["paths"]["/v1/jobs"]["post"]["responses"]["202"]["links"]
+    assert {link["operationId"] for link in links.values()} == on_a_job
+    assert {"get_face_labels", "get_segmentation", "get_labels_ply"} <= on_a_job
+
+
 def test_a_point_clouds_job_has_no_face_labels(client, first_job):
     jid = first_job["job"]["id"]
     r = client.get(f"/v1/jobs/{jid}/face-labels")
