@@ -1461,9 +1461,9 @@ def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: 
 
 def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
     """Triangles of an OBJ's ``f`` lines (``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; negative = relative)."""
-    triangles = _obj_plain_triangles(lines_of_file, n_vertices)
-    if triangles is not None:
-        return triangles if triangles.size else None
+    fanned = _obj_uniform_polygons(lines_of_file, n_vertices)
+    if fanned is not None:
+        return fanned if fanned.size else None
     polygons, seen = [], 0
     for number, content in lines_of_file:
         words = content.split()
@@ -1488,7 +1488,7 @@ def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndar
     return fan_triangles(polygons) if polygons else None  # (every index checked above, in the file's numbering)
 
 
-def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
+def _obj_uniform_polygons(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
     """The fast path of :func:`_obj_faces`: every face ``f i j k …`` of as many positive indices as
     the others (each perhaps with its ``/vt/vn``: triangles, or quads), read at once and fanned; None
     when faces have different numbers of corners or relative indices (the general path)."""
@@ -1509,8 +1509,8 @@ def _obj_plain_triangles(lines: list[tuple[int, str]], n_vertices: int) -> np.nd
 
 
 def _checked_faces(polygons: list[np.ndarray] | np.ndarray, n_vertices: int, where: RowWhere) -> np.ndarray:
-    """Polygons (or an (F, 3) array of triangles) fan-triangulated, after every index is checked to
-    name a vertex of the file."""
+    """Polygons (a list, or an (F, k) array of polygons of one size) fan-triangulated, after every index
+    is checked to name a vertex of the file."""
     if isinstance(polygons, np.ndarray):
         rows = np.flatnonzero(np.any((polygons < 0) | (polygons >= n_vertices), axis=1))
         first_bad = int(rows[0]) if rows.size else None

@@ -137,7 +137,7 @@ def _ply_bytes(ply: plyfile.PlyData) -> bytes:
     ``savetxt`` of the rows as doubles in plyfile's ``%.18g`` — the same bytes (every PLY scalar
     is a double exactly).  Vertex list properties (kept from an input PLY) take plyfile's own way.
     """
-    if any(isinstance(prop, plyfile.PlyListProperty) for prop in ply["vertex"].properties):
+    if _has_list(ply["vertex"]):
         buffer = io.BytesIO()
         ply.write(buffer)
         return buffer.getvalue()
@@ -147,14 +147,29 @@ def _ply_bytes(ply: plyfile.PlyData) -> bytes:
     return b"".join(parts)
 
 
+def _has_list(element: plyfile.PlyElement) -> bool:
+    return any(isinstance(prop, plyfile.PlyListProperty) for prop in element.properties)
+
+
 def _binary_rows(element: plyfile.PlyElement) -> bytes:
+    """The element's rows packed as PLY stores them: a list property (a fixed-length field here) as its
+    length, then its values, in the property's types."""
     data = element.data
-    if not any(isinstance(prop, plyfile.PlyListProperty) for prop in element.properties):
+    if not _has_list(element):
         return data.astype(element.dtype("<"), copy=False).tobytes()
-    rows = np.empty(element.count, dtype=[("count", "u1")] + data.dtype.newbyteorder("<").descr)
-    rows["count"] = 3  # the faces' vertex_indices, three a row (_face_table)
-    for name in data.dtype.names:
-        rows[name] = data[name]
+    layout, lengths = [], {}
+    for prop in element.properties:
+        if isinstance(prop, plyfile.PlyListProperty):
+            count_type, value_type = prop.list_dtype("<")
+            lengths[prop.name] = data.dtype[prop.name].shape[0]
+            layout += [(f"{prop.name} count", count_type), (prop.name, value_type, (lengths[prop.name],))]
+        else:
+            layout.append((prop.name, prop.dtype("<")))
+    rows = np.empty(element.count, dtype=layout)
+    for prop in element.properties:
+        rows[prop.name] = data[prop.name]
+        if prop.name in lengths:
+            rows[f"{prop.name} count"] = lengths[prop.name]
     return rows.tobytes()
 
 
@@ -163,7 +178,7 @@ def _ascii_rows(element: plyfile.PlyElement) -> bytes:
     for prop in element.properties:
         column = element.data[prop.name]
         if isinstance(prop, plyfile.PlyListProperty):
-            columns += [np.full(element.count, 3.0), *column.T]
+            columns += [np.full(element.count, column.shape[1]), *column.T]
         else:
             columns.append(column)
     buffer = io.BytesIO()
@@ -204,13 +219,9 @@ def _face_table(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Structured array: the corners (a fixed-length list property), the face's label and colours."""
     from .mesh import majority_face_labels
 
-    table = np.empty(faces.shape[0], dtype=[("vertex_indices", "<i4", (3,)), ("label", "<i4"),
-                                            ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    per_face = majority_face_labels(faces, labels)
-    colours = label_colors(per_face)
+    table = np.empty(faces.shape[0], dtype=[("vertex_indices", np.dtype("<i4"), (3,))] + _LABEL_COLUMNS)
     table["vertex_indices"] = faces
-    table["label"] = per_face
-    table["red"], table["green"], table["blue"] = colours[:, 0], colours[:, 1], colours[:, 2]
+    _set_label_columns(table, majority_face_labels(faces, labels))
     return table
 
 
@@ -227,14 +238,23 @@ def _vertex_table(points: np.ndarray, labels: np.ndarray, properties: np.ndarray
             if axis not in source:
                 kept.append((axis, np.dtype("f8")))
                 source[axis] = column
-    added = [("label", np.dtype("<i4")), ("red", np.dtype("u1")), ("green", np.dtype("u1")), ("blue", np.dtype("u1"))]
-    table = np.empty(points.shape[0], dtype=kept + added)
+    table = np.empty(points.shape[0], dtype=kept + _LABEL_COLUMNS)
     for name, _ in kept:
         table[name] = source[name]
+    _set_label_columns(table, labels)
+    return table
+
+
+#: The columns every labelled row ends with (a vertex's, a face's), filled by :func:`_set_label_columns`.
+_LABEL_COLUMNS = [("label", np.dtype("<i4")), ("red", np.dtype("u1")), ("green", np.dtype("u1")),
+                  ("blue", np.dtype("u1"))]
+
+
+def _set_label_columns(table: np.ndarray, labels: np.ndarray) -> None:
+    """``table``'s ``label`` and its ``red green blue`` colour (:func:`label_colors`)."""
     colours = label_colors(labels)
     table["label"] = labels
     table["red"], table["green"], table["blue"] = colours[:, 0], colours[:, 1], colours[:, 2]
-    return table
 
 
 def _ply_dtype(dtype: np.dtype) -> np.dtype:
