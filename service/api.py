@@ -200,10 +200,16 @@ def _cloud_view(cloud_id: str, meta: dict) -> dict:
         "format": meta.get("format", "unknown"),
         "filename": meta.get("filename"),
         "properties": list(meta.get("properties", [])),
-        "mesh": meta.get("mesh"),
+        "mesh": _mesh_view(meta),
         "created_at": _iso(meta.get("created_at", 0.0)),
         "links": {"self": f"/v1/clouds/{cloud_id}"},
     }
+
+
+def _mesh_view(meta: dict) -> dict | None:
+    # `faces` is the meta flag ingest sets; clouds stored before faces were kept lack it (False)
+    mesh = meta.get("mesh")
+    return None if mesh is None else {**mesh, "faces_stored": bool(meta.get("faces"))}
 
 
 def _keys_on(svc: Services) -> bool:

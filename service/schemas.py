@@ -44,6 +44,12 @@ class MeshSampling(BaseModel):
     faces_unread: str | None = Field(
         None, description="Why the faces could not be read (the cloud is then the vertices alone)."
     )
+    faces_stored: bool = Field(
+        False,
+        description="Whether the triangles are stored with the cloud, so that its jobs answer `face-labels` and "
+        "write a `face` element into `labels.ply`; false when the faces could not be read, and for a mesh "
+        "stored by an earlier volseg, which did not keep faces (upload it again: with its faces it is another cloud).",
+    )
 
 
 class Cloud(BaseModel):

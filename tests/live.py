@@ -277,6 +277,23 @@ def cad_dumbbell_stl() -> tuple[bytes, int]:
     return mesh.export(file_type="stl"), 24
 
 
+def store_as_before_faces(store_root: Path, cloud_id_with_faces: str) -> str:
+    """Store a mesh cloud again the way a volseg that kept no faces stored it: its points and
+    properties under the id of its points alone, its meta with ``mesh`` but without ``faces``.
+    Returns that id (an upgraded service must read such clouds as they are)."""
+    from service.store import ArtifactStore
+    from volseg.io import cloud_id
+
+    store = ArtifactStore(store_root)
+    art = store.get("clouds", cloud_id_with_faces)
+    arrays = {k: v for k, v in art.arrays.items() if k != "faces"}
+    meta = {k: v for k, v in art.meta.items() if k != "faces"}
+    old_id = cloud_id(arrays["points"])
+    if not store.exists("clouds", old_id):
+        store.put("clouds", old_id, arrays, meta)
+    return old_id
+
+
 def wait_job(client: httpx.Client, job_id: str, timeout: float = 180.0, poll: float = 0.1) -> tuple[dict, list[dict]]:
     """Poll a job until it is terminal; returns the last view and every view seen."""
     seen = []

@@ -291,6 +291,7 @@ def test_a_cad_stl_is_segmented_on_its_faces_not_its_corners(client):
     assert mesh["triangles"] == 36 and mesh["faces_unread"] is None and mesh["gap_share"] > 0.9
     assert cloud["points"] == corners + mesh["surface_samples"] and mesh["surface_samples"] > 1500
     assert "sampled" in cloud["properties"]
+    assert mesh["faces_stored"] is True
     assert client.get(f"/v1/clouds/{cloud['id']}").json()["mesh"] == mesh
     r = client.post("/v1/jobs", json={"cloud_id": cloud["id"], "spec": live.SMALL_SPEC})
     assert r.status_code == 202, r.text
@@ -355,6 +356,25 @@ def test_a_point_clouds_job_has_no_face_labels(client, first_job):
     assert f"/v1/jobs/{jid}/labels" in r.json()["detail"]
     ply = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{jid}/labels.ply").content))
     assert [e.name for e in ply.elements] == ["vertex"] and ply.comments == ["volseg labelled point cloud"]
+
+
+def test_a_mesh_stored_before_faces_were_kept_says_so_and_answers_no_faces(client, service):
+    """A mesh cloud stored by an earlier volseg (points and `mesh`, no faces): its `mesh.faces_stored`
+    is false, its jobs run, `face-labels` answers 404 `no_faces` and `labels.ply` is its points alone."""
+    data, corners = live.cad_dumbbell_stl()
+    new = client.post("/v1/clouds", files={"file": ("bracket.stl", data, "model/stl")}).json()
+    old_id = live.store_as_before_faces(service.store, new["id"])
+    assert old_id != new["id"]
+    old = client.get(f"/v1/clouds/{old_id}").json()
+    assert old["mesh"] == {**new["mesh"], "faces_stored": False} and old["points"] == new["points"]
+    r = client.post("/v1/jobs", json={"cloud_id": old_id, "spec": live.SMALL_SPEC})
+    assert r.status_code == 202, r.text
+    job, _ = live.wait_job(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    r = client.get(f"/v1/jobs/{job['id']}/face-labels")
+    assert r.status_code == 404 and r.json()["code"] == "no_faces", r.text
+    ply = plyfile.PlyData.read(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/labels.ply").content))
+    assert [e.name for e in ply.elements] == ["vertex"] and len(ply["vertex"].data) == new["points"]
 
 
 def test_eigenvalues(client, first_job):

@@ -578,6 +578,26 @@ def test_a_cad_stl_shows_its_vertices_and_the_points_added_on_its_faces(browser,
         p.close()
 
 
+def test_face_labels_are_offered_only_for_a_cloud_whose_faces_are_stored(browser, service, client):
+    """Opened by ?job=: a mesh's job offers its face labels; the same mesh stored by an earlier volseg
+    (no faces kept, `mesh.faces_stored` false) does not, though its `mesh.triangles` is 36."""
+    data, _ = live.cad_dumbbell_stl()
+    new = client.post("/v1/clouds", files={"file": ("bracket.stl", data, "model/stl")}).json()
+    old_id = live.store_as_before_faces(service.store, new["id"])
+    assert client.get(f"/v1/clouds/{old_id}").json()["mesh"]["triangles"] == 36
+    for cloud_id, offered in [(new["id"], True), (old_id, False)]:
+        job = client.post("/v1/jobs", json={"cloud_id": cloud_id, "spec": live.SMALL_SPEC}).json()
+        p = Page(browser, service).open(f"?job={job['id']}")
+        try:
+            p.page.wait_for_function("(id) => document.getElementById('view').dataset.job === id", arg=job["id"],
+                                     timeout=JOB_TIMEOUT_MS)
+            p.page.wait_for_selector("#view[data-colouring=labels]", state="attached", timeout=JOB_TIMEOUT_MS)
+            assert p.page.is_visible("#dl-ply") and p.page.is_visible("#dl-faces") is offered
+            assert p.errors == [] and p.foreign() == []
+        finally:
+            p.close()
+
+
 def test_a_slow_earlier_upload_does_not_overwrite_a_later_one(browser, service, tmp_path):
     """The mesh option changed while the first upload was on its way: the page shows the second."""
     data, corners = live.cad_dumbbell_stl()

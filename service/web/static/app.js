@@ -569,7 +569,7 @@
       }
       // a mesh uploaded with its faces has a label per triangle too
       const cloud = state.cloud && state.cloud.id === job.cloud_id ? state.cloud : null;
-      show($("dl-faces"), Boolean(cloud && cloud.mesh && cloud.mesh.triangles > 0));
+      show($("dl-faces"), Boolean(cloud && cloud.mesh && cloud.mesh.faces_stored));
       $("dl-preview").href = `${base}/preview.png?width=1200&height=900`;
       renderHistory();
     } catch (e) {
