@@ -12,7 +12,8 @@ fastest of ``--repeat`` reads.  LAZ and E57 include starting their decoder's chi
 are read with their faces, which are checked for gaps in the sampling (none here: every vertex is
 on the sphere, 10⁶ of them); ``--mesh vertices`` reads the vertices alone.  The three *quads* rows
 are meshes of N/4 quads of distinct corners (plyfile's PLY, numpy's OFF and OBJ text), fanned into
-triangles as they are read.
+triangles as they are read; the three *mixed* rows meshes of triangles, quads and pentagons in turn
+(N/4 polygons, each vertex in one), which are not read as one array.
 """
 
 from __future__ import annotations
@@ -73,17 +74,23 @@ def _quads(points) -> np.ndarray:
     return np.arange(n).reshape(-1, 4)
 
 
-def _ply_quads(points, intensity) -> bytes:
+def _ply_mesh(points, face) -> bytes:
+    """A binary PLY of float32 vertices and the ``face`` element given (plyfile's)."""
     import plyfile
 
     vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
     vertex["x"], vertex["y"], vertex["z"] = points.T
+    out = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex"), face]).write(out)
+    return out.getvalue()
+
+
+def _ply_quads(points, intensity) -> bytes:
+    import plyfile
+
     face = np.empty(len(_quads(points)), dtype=[("vertex_indices", "<i4", (4,))])
     face["vertex_indices"] = _quads(points)
-    out = io.BytesIO()
-    elements = [plyfile.PlyElement.describe(vertex, "vertex"), plyfile.PlyElement.describe(face, "face")]
-    plyfile.PlyData(elements).write(out)
-    return out.getvalue()
+    return _ply_mesh(points, plyfile.PlyElement.describe(face, "face"))
 
 
 def _off_quads(points, intensity) -> bytes:
@@ -99,6 +106,41 @@ def _obj_quads(points, intensity) -> bytes:
     out = io.BytesIO()
     np.savetxt(out, points, fmt="v %.4f %.4f %.4f")
     np.savetxt(out, _quads(points) + 1, fmt="f %d %d %d %d")
+    return out.getvalue()
+
+
+def _mixed(points) -> list[np.ndarray]:
+    """Triangles, quads and pentagons in turn (as a Blender export mixes them), each vertex in one."""
+    polygons, start, sizes = [], 0, (3, 4, 5)
+    while start + sizes[len(polygons) % 3] <= len(points):
+        size = sizes[len(polygons) % 3]
+        polygons.append(np.arange(start, start + size))
+        start += size
+    return polygons
+
+
+def _ply_mixed(points, intensity) -> bytes:
+    import plyfile
+
+    polygons = _mixed(points)
+    face = np.empty(len(polygons), dtype=[("vertex_indices", "O")])
+    face["vertex_indices"] = polygons
+    return _ply_mesh(points, plyfile.PlyElement.describe(face, "face", val_types={"vertex_indices": "i4"}))
+
+
+def _off_mixed(points, intensity) -> bytes:
+    polygons = _mixed(points)
+    out = io.BytesIO()
+    out.write(f"OFF\n{len(points)} {len(polygons)} 0\n".encode())
+    np.savetxt(out, points, fmt="%.4f")
+    out.write("".join(f"{len(p)} {' '.join(map(str, p))}\n" for p in polygons).encode())
+    return out.getvalue()
+
+
+def _obj_mixed(points, intensity) -> bytes:
+    out = io.BytesIO()
+    np.savetxt(out, points, fmt="v %.4f %.4f %.4f")
+    out.write("".join(f"f {' '.join(map(str, p + 1))}\n" for p in _mixed(points)).encode())
     return out.getvalue()
 
 
@@ -162,7 +204,8 @@ def _ptx(points, intensity) -> bytes:
 WRITERS = {
     "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
     "stl (binary)": (_stl, "stl"), "ply (binary, quads)": (_ply_quads, "ply"), "off (quads)": (_off_quads, "off"),
-    "obj (quads)": (_obj_quads, "obj"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
+    "obj (quads)": (_obj_quads, "obj"), "ply (binary, mixed)": (_ply_mixed, "ply"), "off (mixed)": (_off_mixed, "off"),
+    "obj (mixed)": (_obj_mixed, "obj"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
     "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
     "laz": (_las(True), "laz"), "e57": (_e57, "e57"), "pts": (_pts, "pts"), "ptx": (_ptx, "ptx"),
 }

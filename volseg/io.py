@@ -45,7 +45,7 @@ import numpy.lib.recfunctions as rfn
 import plyfile
 
 from .errors import DegenerateInput, InputError, LimitExceeded, ParseError, UnsupportedFormat, VolsegError
-from .sampling import DEFAULT_MAX_SURFACE_SAMPLES, fan_triangles, surface_gap_samples
+from .sampling import DEFAULT_MAX_SURFACE_SAMPLES, fan_polygons, fan_triangles, ragged_polygons, surface_gap_samples
 
 log = logging.getLogger(__name__)
 
@@ -1379,7 +1379,7 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
     if not lists:
         raise ParseError("the PLY's face element has no list of vertex indices", where="header")
     name = "vertex_indices" if "vertex_indices" in lists else "vertex_index" if "vertex_index" in lists else lists[0]
-    polygons = _ply_uniform_polygons(header, data, body_offset, header.elements.index(face))
+    polygons = _ply_polygons(header, data, body_offset, header.elements.index(face))
     if polygons is not None:
         return _checked_faces(polygons, n_vertices, lambda k: f"face {k}")
     try:
@@ -1391,10 +1391,13 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
                           lambda k: f"face {k}")
 
 
-def _ply_uniform_polygons(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int) -> np.ndarray | None:
-    """The fast path of :func:`_ply_faces`: a face element of one list property whose every row has
-    the first row's number k ≥ 3 of corners (triangles, or quads), read as one (F, k) array (plyfile
-    reads lists row by row: 1 s for the horse's 97k faces); None for any other layout (the general path)."""
+def _ply_polygons(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int
+                  ) -> np.ndarray | tuple[np.ndarray, np.ndarray] | None:
+    """The fast paths of :func:`_ply_faces`, for a face element of one list property (plyfile reads
+    lists row by row: 1 s for the horse's 97k faces).  Rows that all have the first row's number
+    k ≥ 3 of corners (triangles, or quads) are read as one (F, k) array; rows of mixed sizes as
+    (flat indices, sizes).  None for any other layout, or a damaged table: plyfile's path then says
+    what is wrong."""
     face = header.elements[fi]
     if len(face.properties) != 1 or any(_has_list(e) for e in header.elements[:fi]):
         return None
@@ -1404,26 +1407,80 @@ def _ply_uniform_polygons(header: plyfile.PlyData, data: bytes, body_offset: int
         rows = lines[first:first + face.count]
         if len(rows) != face.count:
             return None
-        try:  # rows of unequal length raise; so do rows that are no integers
-            table = np.loadtxt(rows, dtype=np.int64, comments=None, ndmin=2)
-        except ValueError:
-            return None
-        k = table.shape[1] - 1
-        return table[:, 1:] if k >= 3 and np.all(table[:, 0] == k) else None
+        uniform = _ply_ascii_uniform(rows)
+        return uniform if uniform is not None else _ply_ascii_mixed(rows)
     order = header.byte_order
     offset = body_offset + sum(e.count * e.dtype(order).itemsize for e in header.elements[:fi])
-    count_type, index_type = face.properties[0].list_dtype(order)
-    if len(data) - offset < np.dtype(count_type).itemsize:
+    count_type, index_type = (np.dtype(t) for t in face.properties[0].list_dtype(order))
+    uniform = _ply_binary_uniform(data, offset, face.count, count_type, index_type)
+    return uniform if uniform is not None else _ply_binary_mixed(data, offset, face.count, count_type, index_type)
+
+
+def _ply_ascii_uniform(rows: list[bytes]) -> np.ndarray | None:
+    try:  # rows of unequal length raise; so do rows that are no integers
+        table = np.loadtxt(rows, dtype=np.int64, comments=None, ndmin=2)
+    except ValueError:
+        return None
+    k = table.shape[1] - 1
+    return table[:, 1:] if k >= 3 and np.all(table[:, 0] == k) else None
+
+
+def _ply_ascii_mixed(rows: list[bytes]) -> tuple[np.ndarray, np.ndarray] | None:
+    indices: list[int] = []
+    sizes: list[int] = []
+    try:
+        for row in rows:
+            fields = row.split()
+            size = int(fields[0])
+            if size < 0 or len(fields) != size + 1:
+                return None
+            indices.extend(map(int, fields[1:]))
+            sizes.append(size)
+        return np.array(indices, dtype=np.int64), np.array(sizes, dtype=np.int64)
+    except (ValueError, IndexError, OverflowError):
+        return None
+
+
+def _ply_binary_uniform(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype
+                        ) -> np.ndarray | None:
+    if len(data) - offset < count_type.itemsize:
         return None
     k = int(np.frombuffer(data, dtype=count_type, count=1, offset=offset)[0])
     if k < 3:
         return None
     dtype = np.dtype([("n", count_type), ("i", index_type, (k,))])
-    if len(data) - offset < face.count * dtype.itemsize:
+    if len(data) - offset < count * dtype.itemsize:
         return None
-    table = np.frombuffer(data, dtype=dtype, count=face.count, offset=offset)
+    table = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
     # a polygon of another size puts the rows out of step, and some count is then not k
     return table["i"].astype(np.int64) if np.all(table["n"] == k) else None
+
+
+def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rows of mixed sizes: one step per row to find where the next begins, the indices gathered at once."""
+    count_size, index_size = count_type.itemsize, index_type.itemsize
+    byteorder = "big" if count_type.byteorder == ">" else "little"
+    signed = count_type.kind == "i"
+    starts = np.empty(count, dtype=np.int64)
+    sizes = np.empty(count, dtype=np.int64)
+    at, end = offset, len(data)
+    for row in range(count):  # each row's size says where the next one starts
+        if at + count_size > end:
+            return None
+        size = data[at] if count_size == 1 and not signed else int.from_bytes(
+            data[at:at + count_size], byteorder, signed=signed)
+        if size < 0:
+            return None
+        starts[row], sizes[row] = at + count_size, size
+        at += count_size + size * index_size
+    if at > end:
+        return None
+    # every index's first byte, then its bytes side by side, read as the index type
+    first_byte = np.repeat(starts, sizes) + index_size * (
+        np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+    raw = np.frombuffer(data, dtype=np.uint8)[first_byte[:, None] + np.arange(index_size)]
+    return np.ascontiguousarray(raw).view(index_type).reshape(-1).astype(np.int64), sizes
 
 
 def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: int) -> np.ndarray | None:
@@ -1445,18 +1502,24 @@ def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: 
                 return _checked_faces(table[:, 1:], n_vertices, lambda k: f"line {lines[k]}")
     except ValueError:
         pass
-    polygons = []
+    # faces of mixed sizes: their indices gathered in one flat list, checked and fanned at once
+    indices: list[int] = []
+    sizes: list[int] = []
     for number, content in face_lines:
         fields = content.split()
         try:
             corners = int(fields[0])
             if corners < 0 or len(fields) < corners + 1:
                 raise ValueError
-            polygons.append(np.array([int(f) for f in fields[1:corners + 1]], dtype=np.int64))
+            indices.extend(map(int, fields[1:corners + 1]))
         except (ValueError, IndexError):
             raise ParseError(f"expected a face 'n i1 ... in', found {content.strip()[:60]!r}",
                              where=f"line {number}") from None
-    return _checked_faces(polygons, n_vertices, lambda k: f"line {lines[k]}") if polygons else None
+        sizes.append(corners)
+    if not sizes:
+        return None
+    where = lambda k: f"line {lines[k]}"  # noqa: E731
+    return _checked_faces(_flat_polygons(indices, sizes, n_vertices, where), n_vertices, where)
 
 
 def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
@@ -1464,7 +1527,9 @@ def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndar
     fanned = _obj_uniform_polygons(lines_of_file, n_vertices)
     if fanned is not None:
         return fanned if fanned.size else None
-    polygons, seen = [], 0
+    resolved: list[int] = []
+    sizes: list[int] = []
+    seen = 0
     for number, content in lines_of_file:
         words = content.split()
         if words[0] == "v":
@@ -1479,13 +1544,15 @@ def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndar
                 raise ParseError("OBJ vertex indices start at 1 (or count back from -1); found 0",
                                  where=f"line {number}")
             # 1-based; -1 is the last vertex read so far
-            resolved = [i - 1 if i > 0 else seen + i for i in indices]
-            for original, index in zip(indices, resolved):
+            face = [i - 1 if i > 0 else seen + i for i in indices]
+            for original, index in zip(indices, face):
                 if not 0 <= index < n_vertices:
-                    raise ParseError(f"face {len(polygons)} refers to vertex {original} of {n_vertices} "
+                    raise ParseError(f"face {len(sizes)} refers to vertex {original} of {n_vertices} "
                                      "(OBJ counts from 1, or back from -1 before the face)", where=f"line {number}")
-            polygons.append(np.array(resolved, dtype=np.int64))
-    return fan_triangles(polygons) if polygons else None  # (every index checked above, in the file's numbering)
+            resolved.extend(face)
+            sizes.append(len(face))
+    # (every index checked above, in the file's numbering)
+    return fan_polygons(np.array(resolved, dtype=np.int64), np.array(sizes, dtype=np.int64)) if sizes else None
 
 
 def _obj_uniform_polygons(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
@@ -1508,21 +1575,41 @@ def _obj_uniform_polygons(lines: list[tuple[int, str]], n_vertices: int) -> np.n
     return fan_triangles(table - 1)
 
 
-def _checked_faces(polygons: list[np.ndarray] | np.ndarray, n_vertices: int, where: RowWhere) -> np.ndarray:
-    """Polygons (a list, or an (F, k) array of polygons of one size) fan-triangulated, after every index
-    is checked to name a vertex of the file."""
+def _flat_polygons(indices: list[int], sizes: list[int], n_vertices: int, where: RowWhere
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Faces of mixed sizes read as one flat list of indices and their sizes, as int64 arrays (for
+    :func:`_checked_faces`); an index beyond int64 is named as the bad index it is."""
+    try:
+        return np.array(indices, dtype=np.int64), np.array(sizes, dtype=np.int64)
+    except OverflowError:
+        at = next(n for n, i in enumerate(indices) if not -2**63 <= i < 2**63)
+        _raise_bad_face(int(np.searchsorted(np.cumsum(sizes), at, side="right")), indices[at], n_vertices, where)
+        raise  # pragma: no cover - _raise_bad_face raises
+
+
+def _checked_faces(polygons: list[np.ndarray] | np.ndarray | tuple[np.ndarray, np.ndarray], n_vertices: int,
+                   where: RowWhere) -> np.ndarray:
+    """Polygons fan-triangulated, after every index is checked to name a vertex of the file.
+
+    ``polygons`` is an (F, k) array of polygons of one size, a list of index arrays, or the pair (flat
+    indices, sizes) of :func:`volseg.sampling.fan_polygons` for polygons of mixed sizes."""
     if isinstance(polygons, np.ndarray):
         rows = np.flatnonzero(np.any((polygons < 0) | (polygons >= n_vertices), axis=1))
-        first_bad = int(rows[0]) if rows.size else None
-    else:
-        first_bad = next((k for k, p in enumerate(polygons) if p.size and (p.min() < 0 or p.max() >= n_vertices)),
-                         None)
-    if first_bad is not None:
-        polygon = np.asarray(polygons[first_bad])
-        bad = int(polygon[(polygon < 0) | (polygon >= n_vertices)][0])
-        raise ParseError(f"face {first_bad} refers to vertex {bad}; the file has {n_vertices} vertices "
-                         f"(0 … {n_vertices - 1})", where=where(first_bad))
-    return fan_triangles(polygons)
+        if rows.size:
+            polygon = polygons[rows[0]]
+            _raise_bad_face(int(rows[0]), int(polygon[(polygon < 0) | (polygon >= n_vertices)][0]), n_vertices, where)
+        return fan_triangles(polygons)
+    indices, sizes = polygons if isinstance(polygons, tuple) else ragged_polygons(polygons)
+    bad = np.flatnonzero((indices < 0) | (indices >= n_vertices))
+    if bad.size:  # the polygon that holds the first bad index
+        _raise_bad_face(int(np.searchsorted(np.cumsum(sizes), bad[0], side="right")), int(indices[bad[0]]),
+                        n_vertices, where)
+    return fan_polygons(indices, sizes)
+
+
+def _raise_bad_face(face: int, index: int, n_vertices: int, where: RowWhere) -> None:
+    raise ParseError(f"face {face} refers to vertex {index}; the file has {n_vertices} vertices "
+                     f"(0 … {n_vertices - 1})", where=where(face))
 
 
 #: ``read_cloud``'s ``mesh``: 'auto' adds points on the faces where the vertices leave gaps, 'vertices' does not.

@@ -175,7 +175,9 @@ def surface_gap_samples(
 def fan_triangles(polygons: list[np.ndarray] | np.ndarray) -> np.ndarray:
     """(F, 3) triangles of polygons given as index sequences: (i0, ik, ik+1) for each k.
 
-    Polygons with fewer than three corners give no triangle.
+    ``polygons`` is a list of index sequences of any sizes, or an (P, k) array of polygons of
+    one size.  Polygons with fewer than three corners give no triangle.  The triangles come
+    polygon after polygon, each polygon's in fan order (int64).
     """
     if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
         # polygons of one size k, at once: the k - 2 triangles of each polygon in a row, polygon after polygon
@@ -187,11 +189,30 @@ def fan_triangles(polygons: list[np.ndarray] | np.ndarray) -> np.ndarray:
             return polygons
         first = np.broadcast_to(polygons[:, :1], (polygons.shape[0], k - 2))
         return np.stack([first, polygons[:, 1:-1], polygons[:, 2:]], axis=2).reshape(-1, 3)
-    triangles = [np.stack([np.full(len(p) - 2, p[0]), p[1:-1], p[2:]], axis=1)
-                 for p in polygons if len(p) >= 3]
-    if not triangles:
-        return np.empty((0, 3), dtype=np.int64)
-    return np.concatenate(triangles).astype(np.int64, copy=False)
+    return fan_polygons(*ragged_polygons(polygons))
+
+
+def ragged_polygons(polygons: list) -> tuple[np.ndarray, np.ndarray]:
+    """A list of index sequences as one flat int64 array of their indices and their sizes."""
+    sizes = np.fromiter(map(len, polygons), dtype=np.int64, count=len(polygons))
+    if not sizes.sum():
+        return np.empty(0, dtype=np.int64), sizes
+    return np.concatenate([np.asarray(p, dtype=np.int64).reshape(-1) for p in polygons]), sizes
+
+
+def fan_polygons(indices: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """:func:`fan_triangles` of polygons of mixed sizes given flat: polygon p is ``indices[o_p : o_p +
+    sizes[p]]``, with o_p the sum of the sizes before it.  All at once, without a loop over the polygons
+    (a mesh of triangles, quads and n-gons, as Blender exports them)."""
+    indices = np.asarray(indices, dtype=np.int64)
+    sizes = np.asarray(sizes, dtype=np.int64)
+    starts = np.cumsum(sizes) - sizes
+    per_polygon = np.maximum(sizes - 2, 0)  # its number of triangles
+    polygon = np.repeat(np.arange(sizes.size), per_polygon)
+    # the k-th triangle of a polygon (k = 1 … size - 2) is (i0, ik, ik+1)
+    k = np.arange(polygon.size) - np.repeat(np.cumsum(per_polygon) - per_polygon, per_polygon) + 1
+    first = starts[polygon]
+    return np.stack([indices[first], indices[first + k], indices[first + k + 1]], axis=1)
 
 
 def _far_from_every_vertex(tree: cKDTree, candidates: np.ndarray, reach: float) -> np.ndarray:

@@ -1395,13 +1395,71 @@ def test_a_triangle_among_quads_takes_the_general_path(fmt):
 
 @pytest.mark.parametrize("text", [False, True])
 def test_ply_polygons_of_several_sizes_are_fanned(text):
-    """A quad and a triangle: not the one-array path of triangles, plyfile's row-by-row one."""
+    """A quad and a triangle: not the one-array path of polygons of one size, the mixed sizes' one."""
     square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
     data = _ply_bytes(_vertex_table(square), text=text, faces=[np.array([0, 1, 2, 3]), np.array([0, 1, 4])])
     cloud = read_cloud(data)
     assert cloud.triangles == 3 and cloud.surface_samples > 0 and cloud.faces_unread is None
     added = cloud.points[5:]
     assert np.all((added[:, 2] == 0) | (added[:, 1] == 0))  # on the square or on the triangle y = 0
+
+
+def _mixed_polygons(n_vertices: int = 60, n_faces: int = 120, seed: int = 0) -> list[np.ndarray]:
+    """Polygons of 3 to 7 distinct corners in random order (a mesh as Blender exports it)."""
+    rng = np.random.default_rng(seed)
+    return [rng.choice(n_vertices, size=k, replace=False) for k in rng.integers(3, 8, size=n_faces)]
+
+
+def _hand_fan(polygons) -> np.ndarray:
+    return np.array([[p[0], p[j], p[j + 1]] for p in polygons for j in range(1, len(p) - 1)])
+
+
+@pytest.mark.parametrize("text", [False, True])
+@pytest.mark.parametrize("byte_order", ["<", ">"])
+@pytest.mark.parametrize("len_type, val_type", [("u1", "i4"), ("u1", "u4"), ("u2", "i2"), ("i4", "u2"), ("i1", "i4")])
+def test_ply_faces_of_mixed_sizes_are_read_without_plyfile_and_fanned(text, byte_order, len_type, val_type,
+                                                                     monkeypatch):
+    points = _cloud(60)
+    polygons = _mixed_polygons()
+    face_table = np.empty(len(polygons), dtype=[("vertex_indices", "O")])
+    face_table["vertex_indices"] = polygons
+    buffer = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(_vertex_table(points), "vertex"),
+                     plyfile.PlyElement.describe(face_table, "face", len_types={"vertex_indices": len_type},
+                                                 val_types={"vertex_indices": val_type})],
+                    text=text, byte_order=byte_order).write(buffer)
+    monkeypatch.setattr(plyfile.PlyData, "read", lambda *a, **k: pytest.fail("plyfile read the faces"))
+    cloud = read_cloud(buffer.getvalue(), "ply")
+    np.testing.assert_array_equal(cloud.faces, _hand_fan(polygons))
+    # a damaged table (cut short; a row's count one too many) goes to plyfile, which says where
+    monkeypatch.undo()
+    data = buffer.getvalue()
+    cut = read_cloud(data[:-2] if not text else data.rsplit(b" ", 1)[0] + b"\n", "ply")
+    assert cut.faces is None and "cannot read the PLY's faces" in cut.faces_unread, cut.faces_unread
+
+
+@pytest.mark.parametrize("fmt", ["off", "obj"])
+def test_off_and_obj_faces_of_mixed_sizes_are_the_fan_of_each_polygon(fmt):
+    points = _cloud(60)
+    polygons = _mixed_polygons(seed=1)
+    if fmt == "off":
+        text = ("OFF\n60 %d 0\n" % len(polygons) + "".join("%.17g %.17g %.17g\n" % tuple(p) for p in points)
+                + "".join(f"{len(p)} " + " ".join(map(str, p)) + "\n" for p in polygons))
+    else:  # one corner counted back from the last vertex, as OBJ may
+        text = ("".join("v %.17g %.17g %.17g\n" % tuple(p) for p in points)
+                + "".join("f " + " ".join(str(i + 1) for i in p) + "\n" for p in polygons[:-1])
+                + "f " + " ".join(str(i + 1) for i in polygons[-1][:-1]) + f" {polygons[-1][-1] - 60}\n")
+    cloud = read_cloud(text.encode(), fmt)
+    np.testing.assert_array_equal(cloud.faces, _hand_fan(polygons))
+    np.testing.assert_array_equal(cloud.points[:60], points)
+
+
+def test_an_off_face_index_beyond_int64_is_named():
+    data = b"OFF\n4 2 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n4 0 1 2 99999999999999999999999\n"
+    cloud = read_cloud(data, "off")
+    assert cloud.faces is None and cloud.n_points == 4
+    assert cloud.faces_unread == ("face 1 refers to vertex 99999999999999999999999; the file has 4 vertices "
+                                  "(0 … 3) (line 8)")
 
 
 def test_a_short_off_face_list_is_read_as_far_as_it_goes(caplog):

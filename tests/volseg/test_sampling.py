@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from volseg.sampling import MIN_SURFACE_POINTS, fan_triangles, surface_gap_samples
+from volseg.sampling import MIN_SURFACE_POINTS, fan_polygons, fan_triangles, surface_gap_samples
 
 
 def _box(extents=(2.0, 1.0, 1.0)) -> trimesh.Trimesh:
@@ -93,6 +93,16 @@ def test_degenerate_input_gives_nothing():
     assert surface_gap_samples(flat, np.array([[0, 1, 2]])).points.shape == (0, 3)
     assert surface_gap_samples(flat, np.empty((0, 3), dtype=int)).points.shape == (0, 3)
     assert surface_gap_samples(flat[:1], np.array([[0, 0, 0]])).points.shape == (0, 3)
+
+
+def test_fan_polygons_of_mixed_sizes_is_the_fan_of_each_polygon():
+    rng = np.random.default_rng(3)
+    polygons = [rng.integers(0, 100, size=k) for k in [3, 0, 5, 1, 4, 2, 7, 3]]
+    hand = [[p[0], p[j], p[j + 1]] for p in polygons for j in range(1, len(p) - 1)]
+    np.testing.assert_array_equal(fan_polygons(np.concatenate(polygons), [len(p) for p in polygons]), hand)
+    np.testing.assert_array_equal(fan_triangles(polygons), hand)
+    assert fan_polygons(np.empty(0, dtype=int), []).shape == (0, 3)
+    assert fan_triangles([]).shape == (0, 3)
 
 
 def test_fan_triangles():
