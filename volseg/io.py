@@ -485,6 +485,23 @@ def _has_list(element: plyfile.PlyElement) -> bool:
     return any(isinstance(p, plyfile.PlyListProperty) for p in element.properties)
 
 
+def _check_binary_rows_fit(header: plyfile.PlyData, elements: list, data: bytes, body_offset: int) -> None:
+    """Refuse counts the file cannot hold before plyfile reads ``elements`` of a binary PLY: it allocates
+    every element's table from the header's count first (a 157-byte file announcing 2·10⁸ faces made it
+    allocate 1.6 GB), and a row takes at least its scalars and its lists' counts."""
+    order = header.byte_order
+    need = 0
+    for element in elements:
+        row = sum(np.dtype(p.list_dtype(order)[0]).itemsize if isinstance(p, plyfile.PlyListProperty)
+                  else np.dtype(order + p.val_dtype).itemsize for p in element.properties)
+        need += element.count * row
+    available = max(0, len(data) - body_offset)
+    if need > available:
+        counts = ", ".join(f"{e.count} {e.name}" for e in elements)
+        raise ParseError(f"truncated binary PLY: the header announces {counts}, at least {need} bytes, but only "
+                         f"{available} bytes follow it", where="header")
+
+
 def _read_ply_ascii_vertices(header: plyfile.PlyData, vi: int, data: bytes, body_offset: int) -> np.ndarray:
     """Vertex rows of an ASCII PLY: one line per element row, in element order."""
     vertex = header.elements[vi]
@@ -583,6 +600,7 @@ def _read_ply_binary_vertices(header: plyfile.PlyData, vi: int, data: bytes, bod
 
 def _read_ply_binary_with_plyfile(header: plyfile.PlyData, vi: int, data: bytes, body_offset: int) -> np.ndarray:
     """Rare layouts (lists before or in the vertex element): plyfile reads row by row."""
+    _check_binary_rows_fit(header, header.elements[: vi + 1], data, body_offset)
     prefix = plyfile.PlyData(
         [plyfile.PlyElement(e.name, e.properties, e.count) for e in header.elements[: vi + 1]],
         text=False, byte_order=header.byte_order)
@@ -1382,6 +1400,8 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
     polygons = _ply_polygons(header, data, body_offset, header.elements.index(face))
     if polygons is not None:
         return _checked_faces(polygons, n_vertices, lambda k: f"face {k}")
+    if not header.text:  # (an ASCII file's lines were counted against every element's rows already)
+        _check_binary_rows_fit(header, header.elements, data, body_offset)
     try:
         ply = plyfile.PlyData.read(io.BytesIO(data))
         polygons = ply["face"].data[name]
@@ -1460,6 +1480,8 @@ def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype
                       ) -> tuple[np.ndarray, np.ndarray] | None:
     """Rows of mixed sizes: one step per row to find where the next begins, the indices gathered at once."""
     count_size, index_size = count_type.itemsize, index_type.itemsize
+    if count * count_size > len(data) - offset:  # a count the file cannot hold: nothing to allocate for it
+        return None
     byteorder = "big" if count_type.byteorder == ">" else "little"
     signed = count_type.kind == "i"
     starts = np.empty(count, dtype=np.int64)

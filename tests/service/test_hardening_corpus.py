@@ -180,6 +180,11 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     up("header announcing 10^12 vertices (binary)", g,
        upload("big.ply", ply_header(10**12, fmt="binary_little_endian") + bytes(12)), 413, "limit_exceeded",
        r"announces 1000000000000 points")
+    up("a list element before the vertices announcing 10^9 rows (binary)", g,
+       upload("j.ply", b"ply\nformat binary_little_endian 1.0\nelement junk 1000000000\nproperty list uchar int j\n"
+              b"element vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n" + bytes(13)),
+       400, "parse_error",
+       r"truncated binary PLY: the header announces 1000000000 junk, 1 vertex, at least 1000000012 bytes, but only 13")
     up("negative vertex count", g, upload("n.ply", ply_header(-5) + b"0 0 0\n"), 400, "parse_error", r"negative")
     up("non-ASCII header", g, upload("u.ply", "ply\nformat ascii 1.0\ncomment é\xff\n".encode("latin-1")
                                       + ply_header(1)[19:] + b"0 0 0\n"), 400, "parse_error", r"PLY header")

@@ -1454,6 +1454,59 @@ def test_off_and_obj_faces_of_mixed_sizes_are_the_fan_of_each_polygon(fmt):
     np.testing.assert_array_equal(cloud.points[:60], points)
 
 
+_BINARY_TETRA = (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype="<f4").tobytes()
+                 + bytes([3]) + np.array([0, 1, 2], dtype="<i4").tobytes())
+_BINARY_VERTEX = "element vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+
+
+def _binary_ply_header(elements: str) -> bytes:
+    return f"ply\nformat binary_little_endian 1.0\n{elements}end_header\n".encode()
+
+
+@pytest.mark.parametrize("elements, faces_read", [
+    (_BINARY_VERTEX + "element face 200000000\nproperty list uchar int vertex_indices\n", False),
+    (_BINARY_VERTEX + "element face 200000000\nproperty list uchar int vertex_indices\nproperty uchar flags\n", False),
+    # the faces' own table is read without plyfile, and an element after it is not read at all
+    (_BINARY_VERTEX + "element face 1\nproperty list uchar int vertex_indices\n"
+     "element junk 200000000\nproperty list uchar int j\n", True),
+])
+def test_a_binary_ply_announcing_more_faces_than_it_holds_allocates_nothing_for_them(elements, faces_read):
+    """A 60-byte file announcing 2·10⁸ faces: refused from the header's counts and the file's size,
+    before plyfile allocates a table for every announced row (1.6 to 4.3 GB and 5 to 18 s before)."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        cloud = read_cloud(_binary_ply_header(elements) + _BINARY_TETRA, mesh="auto")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20e6, peak
+    np.testing.assert_array_equal(cloud.points[:4], [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    if faces_read:
+        np.testing.assert_array_equal(cloud.faces, [[0, 1, 2]])
+    else:
+        assert cloud.faces is None
+        assert cloud.faces_unread.startswith("truncated binary PLY: the header announces 4 vertex, 200000000 face, "
+                                             "at least "), cloud.faces_unread
+
+
+def test_a_binary_ply_list_element_before_the_vertices_announcing_more_rows_than_it_holds_is_refused():
+    import tracemalloc
+
+    data = _binary_ply_header("element junk 200000000\nproperty list uchar int j\n" + _BINARY_VERTEX) + bytes(49)
+    tracemalloc.start()
+    try:
+        with pytest.raises(ParseError) as info:
+            read_cloud(data)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20e6, peak
+    assert info.value.message == ("truncated binary PLY: the header announces 200000000 junk, 4 vertex, at least "
+                                  "200000048 bytes, but only 49 bytes follow it") and info.value.where == "header"
+
+
 def test_an_off_face_index_beyond_int64_is_named():
     data = b"OFF\n4 2 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n4 0 1 2 99999999999999999999999\n"
     cloud = read_cloud(data, "off")
