@@ -13,7 +13,8 @@ are read with their faces, which are checked for gaps in the sampling (none here
 on the sphere, 10⁶ of them); ``--mesh vertices`` reads the vertices alone.  The three *quads* rows
 are meshes of N/4 quads of distinct corners (plyfile's PLY, numpy's OFF and OBJ text), fanned into
 triangles as they are read; the three *mixed* rows meshes of triangles, quads and pentagons in turn
-(N/4 polygons, each vertex in one), which are not read as one array.
+(N/4 polygons, each vertex in one), which are not read as one array; and a PLY of the vertices and
+64 N polygons of no corners, rows that make no triangle.
 """
 
 from __future__ import annotations
@@ -128,6 +129,17 @@ def _ply_mixed(points, intensity) -> bytes:
     return _ply_mesh(points, plyfile.PlyElement.describe(face, "face", val_types={"vertex_indices": "i4"}))
 
 
+def _ply_empty_faces(points, intensity) -> bytes:
+    """The vertices and 64 N polygons of no corners (one byte each): a file of rows that make no triangle."""
+    import plyfile
+
+    face = plyfile.PlyElement("face", [plyfile.PlyListProperty("vertex_indices", "uchar", "int")], 64 * len(points))
+    header = _ply_mesh(points, plyfile.PlyElement.describe(np.empty(0, dtype=[("vertex_indices", "O")]), "face"))
+    head, body = header.split(b"end_header\n", 1)
+    head = head.replace(b"element face 0", f"element face {face.count}".encode())
+    return head + b"end_header\n" + body + bytes(face.count)
+
+
 def _off_mixed(points, intensity) -> bytes:
     polygons = _mixed(points)
     out = io.BytesIO()
@@ -205,7 +217,8 @@ WRITERS = {
     "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
     "stl (binary)": (_stl, "stl"), "ply (binary, quads)": (_ply_quads, "ply"), "off (quads)": (_off_quads, "off"),
     "obj (quads)": (_obj_quads, "obj"), "ply (binary, mixed)": (_ply_mixed, "ply"), "off (mixed)": (_off_mixed, "off"),
-    "obj (mixed)": (_obj_mixed, "obj"), "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
+    "obj (mixed)": (_obj_mixed, "obj"), "ply (binary, 64 N empty faces)": (_ply_empty_faces, "ply"),
+    "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
     "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
     "laz": (_las(True), "laz"), "e57": (_e57, "e57"), "pts": (_pts, "pts"), "ptx": (_ptx, "ptx"),
 }

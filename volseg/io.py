@@ -1412,11 +1412,11 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
 
 
 def _ply_polygons(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int
-                  ) -> np.ndarray | tuple[np.ndarray, np.ndarray] | None:
+                  ) -> np.ndarray | tuple[np.ndarray, ...] | None:
     """The fast paths of :func:`_ply_faces`, for a face element of one list property (plyfile reads
     lists row by row: 1 s for the horse's 97k faces).  Rows that all have the first row's number
     k ≥ 3 of corners (triangles, or quads) are read as one (F, k) array; rows of mixed sizes as
-    (flat indices, sizes).  None for any other layout, or a damaged table: plyfile's path then says
+    (flat indices, sizes), in a binary file with the rows they come from (:func:`_ply_binary_mixed`).  None for any other layout, or a damaged table: plyfile's path then says
     what is wrong."""
     face = header.elements[fi]
     if len(face.properties) != 1 or any(_has_list(e) for e in header.elements[:fi]):
@@ -1477,32 +1477,74 @@ def _ply_binary_uniform(data: bytes, offset: int, count: int, count_type: np.dty
 
 
 def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype
-                      ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Rows of mixed sizes: one step per row to find where the next begins, the indices gathered at once."""
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Rows of mixed sizes: one step per row to find where the next begins, the indices gathered at once.
+
+    A row's size says where the next row starts, so the rows are found one after the other; where
+    :data:`_RUN` rows in a row have one size, the rows after them are checked for it in one array
+    operation per probe (doubling), so long runs — a mesh of quads with a few triangles, or a file of
+    millions of empty polygons — cost a few operations rather than a step each.  Rows of fewer than
+    three corners give no triangle and are not kept, so what is kept is bounded by the bytes the
+    rows of three corners take, whatever the count: (flat indices, sizes, row numbers) of the others."""
     count_size, index_size = count_type.itemsize, index_type.itemsize
     if count * count_size > len(data) - offset:  # a count the file cannot hold: nothing to allocate for it
         return None
     byteorder = "big" if count_type.byteorder == ">" else "little"
     signed = count_type.kind == "i"
-    starts = np.empty(count, dtype=np.int64)
-    sizes = np.empty(count, dtype=np.int64)
-    at, end = offset, len(data)
-    for row in range(count):  # each row's size says where the next one starts
+    capacity = min(count, (len(data) - offset) // (count_size + 3 * index_size))
+    starts = np.empty(capacity, dtype=np.int64)
+    sizes = np.empty(capacity, dtype=np.int64)
+    rows = np.empty(capacity, dtype=np.int64)
+    at, end, row, kept, run, previous = offset, len(data), 0, 0, 0, -1
+    while row < count:
         if at + count_size > end:
             return None
         size = data[at] if count_size == 1 and not signed else int.from_bytes(
             data[at:at + count_size], byteorder, signed=signed)
         if size < 0:
             return None
-        starts[row], sizes[row] = at + count_size, size
-        at += count_size + size * index_size
+        step = count_size + size * index_size
+        run = run + 1 if size == previous else 1
+        previous = size
+        if size >= 3:
+            if kept == capacity:  # a row beyond the data: damaged
+                return None
+            starts[kept], sizes[kept], rows[kept] = at + count_size, size, row
+            kept += 1
+        at += step
+        row += 1
+        probe = 64
+        while run >= _RUN and row < count:  # the rows from `at` on, `step` bytes apart, while they keep `size`
+            n = min(probe, count - row, (end - at - count_size) // step + 1)
+            if n <= 0:
+                break
+            counts = np.ndarray((n,), dtype=count_type, buffer=data, offset=at, strides=(step,))
+            other = np.flatnonzero(counts != size)
+            same = int(other[0]) if other.size else n
+            if size >= 3:
+                if kept + same > capacity:
+                    return None
+                starts[kept:kept + same] = at + count_size + step * np.arange(same)
+                sizes[kept:kept + same] = size
+                rows[kept:kept + same] = row + np.arange(same)
+                kept += same
+            at += same * step
+            row += same
+            if same < n:
+                break
+            probe *= 2
     if at > end:
         return None
+    starts, sizes, rows = starts[:kept], sizes[:kept], rows[:kept]
     # every index's first byte, then its bytes side by side, read as the index type
     first_byte = np.repeat(starts, sizes) + index_size * (
         np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes))
     raw = np.frombuffer(data, dtype=np.uint8)[first_byte[:, None] + np.arange(index_size)]
-    return np.ascontiguousarray(raw).view(index_type).reshape(-1).astype(np.int64), sizes
+    return np.ascontiguousarray(raw).view(index_type).reshape(-1).astype(np.int64), sizes, rows
+
+
+#: Rows of one size in a row after which :func:`_ply_binary_mixed` checks the following ones at once.
+_RUN = 8
 
 
 def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: int) -> np.ndarray | None:
@@ -1609,23 +1651,24 @@ def _flat_polygons(indices: list[int], sizes: list[int], n_vertices: int, where:
         raise  # pragma: no cover - _raise_bad_face raises
 
 
-def _checked_faces(polygons: list[np.ndarray] | np.ndarray | tuple[np.ndarray, np.ndarray], n_vertices: int,
+def _checked_faces(polygons: list[np.ndarray] | np.ndarray | tuple[np.ndarray, ...], n_vertices: int,
                    where: RowWhere) -> np.ndarray:
     """Polygons fan-triangulated, after every index is checked to name a vertex of the file.
 
     ``polygons`` is an (F, k) array of polygons of one size, a list of index arrays, or the pair (flat
-    indices, sizes) of :func:`volseg.sampling.fan_polygons` for polygons of mixed sizes."""
+    indices, sizes) of :func:`volseg.sampling.fan_polygons` for polygons of mixed sizes, perhaps with
+    a third array, the file's row of each polygon (where rows without triangles were left out)."""
     if isinstance(polygons, np.ndarray):
         rows = np.flatnonzero(np.any((polygons < 0) | (polygons >= n_vertices), axis=1))
         if rows.size:
             polygon = polygons[rows[0]]
             _raise_bad_face(int(rows[0]), int(polygon[(polygon < 0) | (polygon >= n_vertices)][0]), n_vertices, where)
         return fan_triangles(polygons)
-    indices, sizes = polygons if isinstance(polygons, tuple) else ragged_polygons(polygons)
+    indices, sizes, *rows = polygons if isinstance(polygons, tuple) else ragged_polygons(polygons)
     bad = np.flatnonzero((indices < 0) | (indices >= n_vertices))
-    if bad.size:  # the polygon that holds the first bad index
-        _raise_bad_face(int(np.searchsorted(np.cumsum(sizes), bad[0], side="right")), int(indices[bad[0]]),
-                        n_vertices, where)
+    if bad.size:  # the polygon that holds the first bad index, by its row in the file
+        polygon = int(np.searchsorted(np.cumsum(sizes), bad[0], side="right"))
+        _raise_bad_face(int(rows[0][polygon]) if rows else polygon, int(indices[bad[0]]), n_vertices, where)
     return fan_polygons(indices, sizes)
 
 

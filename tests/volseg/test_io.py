@@ -1438,6 +1438,53 @@ def test_ply_faces_of_mixed_sizes_are_read_without_plyfile_and_fanned(text, byte
     assert cut.faces is None and "cannot read the PLY's faces" in cut.faces_unread, cut.faces_unread
 
 
+@pytest.mark.parametrize("byte_order", ["<", ">"])
+def test_ply_runs_of_one_polygon_size_among_others_are_read_whole(byte_order, monkeypatch):
+    """Runs long enough to be checked at once (quads, then empty polygons, pentagons), cut by single
+    triangles, the last run ending the table: every row where the file has it."""
+    rng = np.random.default_rng(5)
+    sizes = [4] * 50 + [3] + [4] * 300 + [0] * 20 + [3, 3] + [5] * 9 + [4] * 7 + [3] + [4] * 129
+    polygons = [rng.choice(60, size=k, replace=False) for k in sizes]
+    face_table = np.empty(len(polygons), dtype=[("vertex_indices", "O")])
+    face_table["vertex_indices"] = polygons
+    buffer = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(_vertex_table(_cloud(60)), "vertex"),
+                     plyfile.PlyElement.describe(face_table, "face", len_types={"vertex_indices": "u2"},
+                                                 val_types={"vertex_indices": "i4"})],
+                    byte_order=byte_order).write(buffer)
+    monkeypatch.setattr(plyfile.PlyData, "read", lambda *a, **k: pytest.fail("plyfile read the faces"))
+    np.testing.assert_array_equal(read_cloud(buffer.getvalue()).faces, _hand_fan(polygons))
+
+
+def test_binary_ply_rows_without_triangles_are_skipped_and_a_bad_face_is_named_by_its_row():
+    points = _cloud(10)
+    polygons = [np.array([0, 1, 2]), np.array([], dtype=int), np.array([3, 99]), np.array([4]),
+                np.array([5, 6, 7, 8])] + [np.array([], dtype=int)] * 40 + [np.array([1, 2, 3])]
+    np.testing.assert_array_equal(read_cloud(_ply_bytes(_vertex_table(points), text=False, faces=polygons)).faces,
+                                  [[0, 1, 2], [5, 6, 7], [5, 7, 8], [1, 2, 3]])  # a 2-corner face is no triangle
+    polygons[-1] = np.array([1, 2, 10])
+    cloud = read_cloud(_ply_bytes(_vertex_table(points), text=False, faces=polygons))
+    assert cloud.faces is None and cloud.faces_unread.startswith("face 45 refers to vertex 10;"), cloud.faces_unread
+
+
+def test_a_binary_ply_of_millions_of_empty_polygons_keeps_nothing_for_them():
+    """Rows of no corners, one byte each: walked in runs, and nothing kept for them (they were an
+    array entry each, 16 bytes a byte of the file)."""
+    import tracemalloc
+
+    n = 4_000_000
+    data = (_binary_ply_header(_BINARY_VERTEX + f"element face {n + 1}\nproperty list uchar int vertex_indices\n")
+            + _BINARY_TETRA[:48] + bytes(n) + _BINARY_TETRA[48:])
+    tracemalloc.start()
+    try:
+        cloud = read_cloud(data, mesh="auto")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    np.testing.assert_array_equal(cloud.faces, [[0, 1, 2]])
+    assert peak < 3 * len(data), (peak, len(data))
+
+
 @pytest.mark.parametrize("fmt", ["off", "obj"])
 def test_off_and_obj_faces_of_mixed_sizes_are_the_fan_of_each_polygon(fmt):
     points = _cloud(60)
