@@ -35,6 +35,7 @@ import hashlib
 import io
 import logging
 import re
+from array import array
 from dataclasses import dataclass
 from os import PathLike, fspath
 from pathlib import Path
@@ -398,15 +399,89 @@ def _decode_text(data: bytes) -> str:
         raise ParseError(f"not a text file: byte {exc.start} is not valid UTF-8", where=f"byte {exc.start}") from exc
 
 
-def _significant_lines(text: str) -> list[tuple[int, str]]:
-    """(1-based line number, content) of the lines left after '#' comments and blanks."""
-    out = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if "#" in line:
-            line = line.split("#", 1)[0]
-        if line.strip():
-            out.append((number, line))
-    return out
+class _Lines:
+    """The significant lines of a text, as :func:`_significant_lines` gives them: ``lines[k]`` is
+    (1-based line number, content), a slice is a ``_Lines`` again, iteration gives the pairs.
+
+    The numbers are kept in one array and the contents in one list, not as a pair object per line:
+    a line of "0 0 0" costs about 60 bytes instead of 190."""
+
+    __slots__ = ("numbers", "contents")
+
+    def __init__(self, numbers: array, contents: list[str]):
+        self.numbers, self.contents = numbers, contents
+
+    def __len__(self) -> int:
+        return len(self.contents)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return _Lines(self.numbers[k], self.contents[k])
+        return self.numbers[k], self.contents[k]
+
+    def __iter__(self):
+        return zip(self.numbers, self.contents)
+
+
+#: Characters of text that :func:`_significant_lines` splits at a time (after a newline).
+_LINES_CHUNK = 1 << 20
+
+
+def _significant_lines(text: str, max_lines: int | None = None, limit: Callable[[int], str] | None = None
+                       ) -> _Lines:
+    """(1-based line number, content) of the lines left after '#' comments and blanks.
+
+    With ``max_lines``, a text of more significant lines is refused (:class:`LimitExceeded`, with
+    ``limit(n)`` as the message, n the text's count of them) while they are counted, before they
+    are all kept: a file of millions of short lines would otherwise cost far more memory than the
+    largest file the limits let through.  The text is split a chunk at a time, cut after a newline,
+    so the line numbers are those of ``text.splitlines()``."""
+    numbers, contents = array("q"), []
+    start, base, counted = 0, 0, 0
+    while start < len(text):
+        end = text.find("\n", start + _LINES_CHUNK)
+        end = len(text) if end < 0 else end + 1
+        chunk = text[start:end]
+        lines = chunk.splitlines()
+        if "#" not in chunk and all(map(str.strip, lines)):  # every line a line of data: taken at once
+            kept = len(lines)
+            if max_lines is None or counted + kept <= max_lines:
+                numbers.extend(range(base + 1, base + 1 + kept))
+                contents.extend(lines)
+        else:
+            kept = 0
+            for number, line in enumerate(lines, start=base + 1):
+                if "#" in line:
+                    line = line.split("#", 1)[0]
+                if line.strip():
+                    kept += 1
+                    if max_lines is None or counted + kept <= max_lines:
+                        numbers.append(number)
+                        contents.append(line)
+        counted += kept
+        if max_lines is not None and counted > max_lines:
+            contents.clear()  # from here on the lines are only counted
+        base += len(lines)
+        start = end
+    if max_lines is not None and counted > max_lines:
+        raise LimitExceeded(limit(counted) if limit else f"the input has {counted} lines of data, more than "
+                            f"the limit of {max_lines}", where="file")
+    return _Lines(numbers, contents)
+
+
+#: Lines of data a text mesh (OFF, OBJ, ASCII PLY) may have per point of the limit: its vertices, and
+#: faces, texture coordinates and normals (a closed triangle mesh has two faces per vertex).
+MESH_LINES_PER_POINT = 8
+
+
+def _line_limit(max_points: int | None, per_point: int, what: str) -> dict:
+    """:func:`_significant_lines`' ``max_lines`` and ``limit`` for a text of ``per_point`` lines a point."""
+    if max_points is None:
+        return {}
+    max_lines = per_point * max_points + 64  # (and a few lines of header)
+    return {"max_lines": max_lines,
+            "limit": lambda n: (f"{what} has {n} lines of data, more than the {max_lines} that the limit of "
+                                f"{max_points} points allows")}
 
 
 def _as_points(columns: np.ndarray) -> np.ndarray:
@@ -431,7 +506,7 @@ def _read_ply(data: bytes, max_points: int | None):
     _check_ply_vertex_properties(vertex)
     _check_count(vertex.count, max_points, where="header")
     if header.text:
-        table = _read_ply_ascii_vertices(header, vi, data, body_offset)
+        table = _read_ply_ascii_vertices(header, vi, data, body_offset, max_points)
     else:
         table = _read_ply_binary_vertices(header, vi, data, body_offset)
     table = _native(table)
@@ -502,7 +577,8 @@ def _check_binary_rows_fit(header: plyfile.PlyData, elements: list, data: bytes,
                          f"{available} bytes follow it", where="header")
 
 
-def _read_ply_ascii_vertices(header: plyfile.PlyData, vi: int, data: bytes, body_offset: int) -> np.ndarray:
+def _read_ply_ascii_vertices(header: plyfile.PlyData, vi: int, data: bytes, body_offset: int,
+                             max_points: int | None = None) -> np.ndarray:
     """Vertex rows of an ASCII PLY: one line per element row, in element order."""
     vertex = header.elements[vi]
     body = data[body_offset:]
@@ -514,6 +590,12 @@ def _read_ply_ascii_vertices(header: plyfile.PlyData, vi: int, data: bytes, body
         raise ParseError(
             f"truncated PLY: the header announces {vertex.count} vertices but the file has at most "
             f"{max(0, max_lines - first_row)} vertex lines", where="header")
+    # every line is kept below, so a file of more lines than a mesh within the limit takes is refused first
+    limit = _line_limit(max_points, MESH_LINES_PER_POINT, "the PLY")
+    if limit and max_lines > limit["max_lines"]:
+        lines_of_data = max(total_rows, _count_nonblank_lines(body))
+        if lines_of_data > limit["max_lines"]:
+            raise LimitExceeded(limit["limit"](lines_of_data), where="file")
     header_lines = data[:body_offset].count(b"\n")
     lines = body.splitlines()
     rows = [i for i, line in enumerate(lines) if line and not line.isspace()]
@@ -530,6 +612,18 @@ def _read_ply_ascii_vertices(header: plyfile.PlyData, vi: int, data: bytes, body
         return np.loadtxt(vertex_lines, dtype=vertex.dtype(), comments=None, ndmin=1)
     except ValueError as exc:
         raise _locate_ascii_vertex_error(vertex, vertex_lines, line_of, exc) from exc
+
+
+def _count_nonblank_lines(body: bytes) -> int:
+    """The lines of ``body`` that are not blank, counted a chunk at a time (nothing is kept)."""
+    count, start = 0, 0
+    while start < len(body):
+        end = body.find(b"\n", start + _LINES_CHUNK)
+        end = len(body) if end < 0 else end + 1
+        lines = body[start:end].splitlines()
+        count += len(lines) if all(map(bytes.strip, lines)) else sum(1 for line in lines if line.strip())
+        start = end
+    return count
 
 
 def _ascii_count_message(header: plyfile.PlyData, vi: int, n_lines: int) -> str:
@@ -657,7 +751,7 @@ def _check_byte_order(table: np.ndarray, byte_order: str) -> None:
 
 
 def _read_text_columns(data: bytes, max_points: int | None):
-    lines = _significant_lines(_decode_text(data))
+    lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 1, "the text"))
     if not lines:
         raise ParseError("no data lines (the text is empty or only comments)", where="file")
     first_fields = _split_fields(lines[0][1], _detect_delimiter(lines[0][1]))
@@ -770,7 +864,7 @@ def _free_name(name: str, taken) -> str:
 
 def _read_off(data: bytes, max_points: int | None):
     """The vertex lines, and (deferred) the face lines' triangles."""
-    counts_line, n_vertices, n_faces, rest = _off_layout(data)
+    counts_line, n_vertices, n_faces, rest = _off_layout(data, max_points)
     _check_count(n_vertices, max_points, where=f"line {counts_line}")
     if len(rest) < n_vertices:
         raise ParseError(f"truncated OFF: the header announces {n_vertices} vertices but only {len(rest)} "
@@ -788,9 +882,9 @@ def _read_off(data: bytes, max_points: int | None):
             lambda: _off_faces(rest[n_vertices:], n_vertices, n_faces))
 
 
-def _off_layout(data: bytes) -> tuple[int, int, int, list[tuple[int, str]]]:
+def _off_layout(data: bytes, max_points: int | None = None) -> tuple[int, int, int, _Lines]:
     """(line of the counts, nV, nF, the significant lines after the counts) of an OFF file."""
-    lines = _significant_lines(_decode_text(data))
+    lines = _significant_lines(_decode_text(data), **_line_limit(max_points, MESH_LINES_PER_POINT, "the OFF file"))
     if not lines:
         raise ParseError("no data lines in the OFF file", where="file")
     number, content = lines[0]
@@ -895,11 +989,12 @@ def _npy_header(stream: io.BytesIO) -> tuple[tuple[int, ...], np.dtype, int]:
 
 def _read_obj(data: bytes, max_points: int | None):
     """The ``v x y z [w | r g b]`` lines of a Wavefront OBJ, in file order; the rest is ignored."""
-    lines = _significant_lines(_decode_text(data))
+    lines = _significant_lines(_decode_text(data), **_line_limit(max_points, MESH_LINES_PER_POINT, "the OBJ"))
+    # counted before they are kept: a file of more vertices is refused before it costs their memory
+    _check_count(sum(1 for content in lines.contents if content.split(None, 1)[0] == "v"), max_points, where="file")
     # (line number, what follows the "v") of every vertex statement
     vertex_lines = [(number, words[1] if len(words) > 1 else "")
                     for number, content in lines for words in [content.split(None, 1)] if words[0] == "v"]
-    _check_count(len(vertex_lines), max_points, where="file")
     if not vertex_lines:  # refused by read_cloud as no points
         return _as_points(np.empty((0, 3))), None, lambda i: "file", None
     try:
@@ -1280,7 +1375,7 @@ def _read_pts(data: bytes, max_points: int | None):
 
     A file without the count line (some tools write the rows alone) is read as columns.
     """
-    lines = _significant_lines(_decode_text(data))
+    lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 2, "the PTS"))  # a count line a point at most
     if lines and len(lines[0][1].split()) != 1:
         return _read_text_columns(data, max_points)
     rows, k, total = [], 0, 0
@@ -1312,7 +1407,7 @@ def _read_ptx(data: bytes, max_points: int | None):
     translation in the last row: p' = p R + t); the grid's missing points, written as
     ``0 0 0``, are left out.
     """
-    lines = _significant_lines(_decode_text(data))
+    lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 1 + _PTX_HEADER_LINES, "the PTX"))
     rows, transforms, sizes, k, total = [], [], [], 0, 0
     while k < len(lines):
         header = lines[k:k + _PTX_HEADER_LINES]
@@ -1547,7 +1642,7 @@ def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype
 _RUN = 8
 
 
-def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: int) -> np.ndarray | None:
+def _off_faces(after_vertices: _Lines, n_vertices: int, n_faces: int) -> np.ndarray | None:
     """Triangles of an OFF's face lines ``n i1 … in [colour]`` (the significant lines after the
     vertex lines); a short face list is read as far as it goes."""
     face_lines = after_vertices[:n_faces]
@@ -1556,11 +1651,11 @@ def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: 
                     n_faces, len(face_lines))
     if not face_lines:
         return None
-    lines = [number for number, _ in face_lines]
+    lines = face_lines.numbers
     try:  # the fast path: every face "k i1 … ik" with the first one's k ≥ 3 (any colour after it left out)
         corners = int(face_lines[0][1].split(None, 1)[0])
         if corners >= 3:
-            table = np.loadtxt([c for _, c in face_lines], dtype=np.int64, usecols=range(corners + 1),
+            table = np.loadtxt(face_lines.contents, dtype=np.int64, usecols=range(corners + 1),
                                comments=None, ndmin=2)
             if np.all(table[:, 0] == corners):
                 return _checked_faces(table[:, 1:], n_vertices, lambda k: f"line {lines[k]}")
@@ -1568,7 +1663,7 @@ def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: 
         pass
     # faces of mixed sizes: their indices gathered in one flat list, checked and fanned at once
     indices: list[int] = []
-    sizes: list[int] = []
+    sizes = array("q")
     for number, content in face_lines:
         fields = content.split()
         try:
@@ -1586,7 +1681,7 @@ def _off_faces(after_vertices: list[tuple[int, str]], n_vertices: int, n_faces: 
     return _checked_faces(_flat_polygons(indices, sizes, n_vertices, where), n_vertices, where)
 
 
-def _obj_faces(lines_of_file: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
+def _obj_faces(lines_of_file: _Lines, n_vertices: int) -> np.ndarray | None:
     """Triangles of an OBJ's ``f`` lines (``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; negative = relative)."""
     fanned = _obj_uniform_polygons(lines_of_file, n_vertices)
     if fanned is not None:

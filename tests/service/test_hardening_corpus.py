@@ -268,6 +268,9 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     up("NPY truncated", g, upload("t.npy", npy_bytes(good)[:-100]), 400, "parse_error", r"truncated NPY")
     up("NPY of shape (N, 2)", g, upload("s.npy", npy_bytes(good[:, :2])), 400, "parse_error", r"shape")
     up("OFF truncated", g, upload("t.off", b"OFF\n10 0 0\n0 0 0\n1 1 1\n"), 400, "parse_error", r"truncated OFF")
+    up("OFF of 10^6 two-byte face lines (more lines than the limit allows)", g,
+       upload("l.off", b"OFF\n4 1000000 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n" + b"0\n" * 1_000_000), 413,
+       "limit_exceeded", r"the OFF file has 1000006 lines of data, more than the 800064 that the limit of 100000 points")
     up("4OFF", g, upload("f.off", b"4OFF\n1 0 0\n0 0 0 0\n"), 415, "unsupported_format", r"4-D")
     up("text with 2 columns", g, raw(b"0 0\n1 1\n2 2\n", "text/plain", format="xyz"), 400, "parse_error",
        r"at least 3 numeric columns")

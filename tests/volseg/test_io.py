@@ -1613,3 +1613,70 @@ def test_the_limits_bound_the_samples():
     assert read_cloud(data, max_surface_samples=50).surface_samples <= 50
     with pytest.raises(InputError, match="mesh must be one of auto, vertices"):
         read_cloud(data, mesh="faces")
+
+
+def _reference_significant_lines(text: str) -> list[tuple[int, str]]:
+    """The rule, line by line: '#' starts a comment, blank lines go, numbers are splitlines()'s."""
+    out = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        line = line.split("#", 1)[0]
+        if line.strip():
+            out.append((number, line))
+    return out
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.sampled_from(["1 2 3", "4 5 6 # c", "# only a comment", "", "   ", "\u3000", "7\t8\t9",
+                                 "x"]), max_size=60),
+       st.lists(st.sampled_from(["\n", "\r\n", "\r", "\v", "\x1c", "\u2028"]), min_size=1, max_size=60),
+       st.integers(1, 16))
+def test_significant_lines_split_in_chunks_are_those_of_the_whole_text(monkeypatch, rows, ends, chunk):
+    import volseg.io as vio
+
+    text = "".join(row + ends[k % len(ends)] for k, row in enumerate(rows))
+    monkeypatch.setattr(vio, "_LINES_CHUNK", chunk)
+    lines = vio._significant_lines(text)
+    assert list(lines) == _reference_significant_lines(text)
+    assert [lines[k] for k in range(len(lines))] == list(lines) and list(lines[1:3]) == list(lines)[1:3]
+
+
+def test_a_text_of_more_lines_than_the_limit_allows_is_refused_before_they_are_kept():
+    """100 064 lines of data at most for a limit of 100 000 points; comments and blank lines do not count."""
+    rows = "".join(f"{k} {k % 7} {k % 11}\n" for k in range(100_065))
+    with pytest.raises(LimitExceeded) as info:
+        read_cloud(rows.encode(), "xyz", max_points=100_000)
+    assert info.value.message == ("the text has 100065 lines of data, more than the 100064 that the limit of "
+                                  "100000 points allows")
+    commented = "# a comment\n\n" * 200_000 + "".join(f"{k} {k % 7} {k % 11}\n" for k in range(1000))
+    assert read_cloud(commented.encode(), "xyz", max_points=100_000).n_points == 1000
+    # a mesh: eight lines a point (vertices, faces, texture coordinates, normals)
+    off = b"OFF\n4 900000 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n" + b"3 0 1 2\n" * 900_000
+    with pytest.raises(LimitExceeded) as info:
+        read_cloud(off, "off", max_points=100_000)
+    assert "the OFF file has 900006 lines of data, more than the 800064" in info.value.message
+    assert read_cloud(off, "off", max_points=200_000).faces.shape == (900_000, 3)
+
+
+@pytest.mark.parametrize("fmt", ["off", "obj", "ply", "xyz", "pts"])
+def test_a_file_of_millions_of_short_lines_is_refused_in_a_fraction_of_its_memory(fmt):
+    """4·10⁶ lines of two bytes (8 MB) against a limit of 10 000 points: refused, and what is kept
+    for the lines while they are counted stays within a few times the file (it was about 190 bytes
+    a line kept, 90 times the file)."""
+    n = 4_000_000
+    head = {"off": b"OFF\n4 %d 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n" % n,
+            "obj": b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n",
+            "ply": b"ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                   b"element face %d\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
+                   % n,
+            "xyz": b"", "pts": b"%d\n" % n}[fmt]
+    line = {"obj": b"f\n", "xyz": b"1\n", "pts": b"1\n"}.get(fmt, b"0\n")
+    data = head + line * n
+    tracemalloc.start()
+    try:
+        with pytest.raises(LimitExceeded) as info:
+            read_cloud(data, fmt, max_points=10_000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert "lines of data, more than the" in info.value.message, info.value.message
+    assert peak < 6 * len(data), (peak, len(data))
