@@ -469,6 +469,10 @@ def _significant_lines(text: str, max_lines: int | None = None, limit: Callable[
     return _Lines(numbers, contents)
 
 
+#: Most columns a text of columns may have: x y z and the points' properties (scanner exports have a
+#: dozen at most; each column is a field of every point, of the store's table and of the labelled PLY).
+MAX_TEXT_COLUMNS = 256
+
 #: Lines of data a text mesh (OFF, OBJ, ASCII PLY) may have per point of the limit: its vertices, and
 #: faces, texture coordinates and normals (a closed triangle mesh has two faces per vertex).
 MESH_LINES_PER_POINT = 8
@@ -770,6 +774,9 @@ def _read_text_columns(data: bytes, max_points: int | None):
     n_columns = len(_split_fields(lines[0][1], delimiter))
     if n_columns < 3:
         raise ParseError(f"need at least 3 numeric columns (x y z), found {n_columns}", where=f"line {lines[0][0]}")
+    if n_columns > MAX_TEXT_COLUMNS:  # each column is a property of every point (and a field of the labelled PLY)
+        raise ParseError(f"the data have {n_columns} columns; at most {MAX_TEXT_COLUMNS} are read (x y z and "
+                         "the points' properties)", where=f"line {lines[0][0]}")
     if names is not None and len(names) != n_columns:
         raise ParseError(f"the header line has {len(names)} names but the data have {n_columns} columns",
                          where=f"line {header_line}")
@@ -828,14 +835,16 @@ def _locate_text_error(lines, contents, delimiter, n_columns, exc: Exception) ->
 def _property_names(names: list[str] | None, n_columns: int) -> list[str]:
     """x, y, z, then header names made PLY-safe and unique (or col3, col4, ...)."""
     out = ["x", "y", "z"]
+    taken = set(out)
     for column in range(3, n_columns):
         raw = names[column] if names else ""
         name = re.sub(r"[^A-Za-z0-9_]", "_", raw.strip()) or f"col{column}"
         base, suffix = name, 1
-        while name in out:
+        while name in taken:
             suffix += 1
             name = f"{base}_{suffix}"
         out.append(name)
+        taken.add(name)
     return out
 
 

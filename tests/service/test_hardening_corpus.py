@@ -271,6 +271,8 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     up("OFF of 10^6 two-byte face lines (more lines than the limit allows)", g,
        upload("l.off", b"OFF\n4 1000000 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n" + b"0\n" * 1_000_000), 413,
        "limit_exceeded", r"the OFF file has 1000006 lines of data, more than the 800064 that the limit of 100000 points")
+    up("text of one row of 10^5 columns", g, upload("w.xyz", b"0 " * 100_000 + b"\n"), 400, "parse_error",
+       r"the data have 100000 columns; at most 256 are read")
     up("4OFF", g, upload("f.off", b"4OFF\n1 0 0\n0 0 0 0\n"), 415, "unsupported_format", r"4-D")
     up("text with 2 columns", g, raw(b"0 0\n1 1\n2 2\n", "text/plain", format="xyz"), 400, "parse_error",
        r"at least 3 numeric columns")

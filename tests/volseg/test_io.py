@@ -1680,3 +1680,20 @@ def test_a_file_of_millions_of_short_lines_is_refused_in_a_fraction_of_its_memor
         tracemalloc.stop()
     assert "lines of data, more than the" in info.value.message, info.value.message
     assert peak < 6 * len(data), (peak, len(data))
+
+
+def test_a_text_of_more_columns_than_are_read_is_refused_at_once():
+    """One row of 10⁵ numbers (200 kB): a 400 naming the limit, in milliseconds (the property names were
+    made unique against a list, 20 s for 8·10⁴ columns); 256 columns are read, their names unique."""
+    started = time.perf_counter()
+    with pytest.raises(ParseError) as info:
+        read_cloud(b"0 " * 100_000 + b"\n", "xyz")
+    assert time.perf_counter() - started < 5.0
+    assert info.value.message == ("the data have 100000 columns; at most 256 are read (x y z and the points' "
+                                  "properties)") and info.value.where == "line 1"
+    header = "x y z " + " ".join(["a"] * 253)
+    rows = "\n".join(" ".join(str(float(k + c)) for c in range(256)) for k in range(12))
+    cloud = read_cloud((header + "\n" + rows + "\n").encode(), "xyz")
+    names = cloud.properties.dtype.names
+    assert len(names) == 256 and len(set(names)) == 256 and names[3:6] == ("a", "a_2", "a_3")
+    np.testing.assert_array_equal(cloud.properties[names[-1]], np.arange(12) + 255.0)
