@@ -473,6 +473,10 @@ def _significant_lines(text: str, max_lines: int | None = None, limit: Callable[
 #: dozen at most; each column is a field of every point, of the store's table and of the labelled PLY).
 MAX_TEXT_COLUMNS = 256
 
+#: Most corners a face of a text mesh may have: a line of more is no face (and would cost a string a
+#: corner to split); binary PLY faces take no memory per corner and have no such limit.
+MAX_FACE_CORNERS = 1 << 16
+
 #: Lines of data a text mesh (OFF, OBJ, ASCII PLY) may have per point of the limit: its vertices, and
 #: faces, texture coordinates and normals (a closed triangle mesh has two faces per vertex).
 MESH_LINES_PER_POINT = 8
@@ -758,6 +762,7 @@ def _read_text_columns(data: bytes, max_points: int | None):
     lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 1, "the text"))
     if not lines:
         raise ParseError("no data lines (the text is empty or only comments)", where="file")
+    _check_columns(*lines[0], _detect_delimiter(lines[0][1]))
     first_fields = _split_fields(lines[0][1], _detect_delimiter(lines[0][1]))
     names, header_line = None, None
     if not all(_is_number(f) for f in first_fields[:3]):
@@ -767,6 +772,7 @@ def _read_text_columns(data: bytes, max_points: int | None):
             raise ParseError("only a header line, no data rows", where=f"line {header_line}")
     # The data decide the separator; a header may use the same one or its own.
     delimiter = _detect_delimiter(lines[0][1])
+    _check_columns(*lines[0], delimiter)
     if header_line is not None:
         names = _split_fields(header_content, delimiter)
         if len(names) == 1:
@@ -774,9 +780,6 @@ def _read_text_columns(data: bytes, max_points: int | None):
     n_columns = len(_split_fields(lines[0][1], delimiter))
     if n_columns < 3:
         raise ParseError(f"need at least 3 numeric columns (x y z), found {n_columns}", where=f"line {lines[0][0]}")
-    if n_columns > MAX_TEXT_COLUMNS:  # each column is a property of every point (and a field of the labelled PLY)
-        raise ParseError(f"the data have {n_columns} columns; at most {MAX_TEXT_COLUMNS} are read (x y z and "
-                         "the points' properties)", where=f"line {lines[0][0]}")
     if names is not None and len(names) != n_columns:
         raise ParseError(f"the header line has {len(names)} names but the data have {n_columns} columns",
                          where=f"line {header_line}")
@@ -805,6 +808,21 @@ def _detect_delimiter(line: str) -> str | None:
 def _strip_trailing_delimiter(content: str, delimiter: str | None) -> str:
     # Some exporters end every row with the separator; that is not an empty column.
     return content.rstrip().rstrip(delimiter) if delimiter else content
+
+
+def _check_columns(number: int, content: str, delimiter: str | None) -> None:
+    """Refuse a line of more than :data:`MAX_TEXT_COLUMNS` fields before it is split (a field a string:
+    a line of 10⁷ numbers would cost half a gigabyte to split), naming how many it has."""
+    if delimiter:
+        n_columns = _strip_trailing_delimiter(content, delimiter).count(delimiter) + 1
+    elif len(content.split(None, MAX_TEXT_COLUMNS)) <= MAX_TEXT_COLUMNS:  # at most MAX + 1 strings
+        return
+    else:
+        n_columns = sum(1 for _ in re.finditer(r"\S+", content))  # counted, not kept
+    # each column is a property of every point (and a field of the labelled PLY)
+    if n_columns > MAX_TEXT_COLUMNS:
+        raise ParseError(f"the data have {n_columns} columns; at most {MAX_TEXT_COLUMNS} are read (x y z and "
+                         "the points' properties)", where=f"line {number}")
 
 
 def _split_fields(content: str, delimiter: str | None) -> list[str]:
@@ -1554,9 +1572,9 @@ def _ply_ascii_mixed(rows: list[bytes]) -> tuple[np.ndarray, np.ndarray] | None:
     sizes: list[int] = []
     try:
         for row in rows:
-            fields = row.split()
+            fields = row.split(None, MAX_FACE_CORNERS + 1)
             size = int(fields[0])
-            if size < 0 or len(fields) != size + 1:
+            if size < 0 or size > MAX_FACE_CORNERS or len(fields) != size + 1:
                 return None
             indices.extend(map(int, fields[1:]))
             sizes.append(size)
@@ -1663,31 +1681,36 @@ def _off_faces(after_vertices: _Lines, n_vertices: int, n_faces: int) -> np.ndar
     lines = face_lines.numbers
     try:  # the fast path: every face "k i1 … ik" with the first one's k ≥ 3 (any colour after it left out)
         corners = int(face_lines[0][1].split(None, 1)[0])
-        if corners >= 3:
+        if 3 <= corners <= MAX_FACE_CORNERS and not _a_line_too_long_for_a_face(face_lines.contents):
             table = np.loadtxt(face_lines.contents, dtype=np.int64, usecols=range(corners + 1),
                                comments=None, ndmin=2)
             if np.all(table[:, 0] == corners):
                 return _checked_faces(table[:, 1:], n_vertices, lambda k: f"line {lines[k]}")
     except ValueError:
         pass
-    # faces of mixed sizes: their indices gathered in one flat list, checked and fanned at once
-    indices: list[int] = []
+    # faces of mixed sizes: their indices gathered in one flat array, checked and fanned at once
+    indices = array("q")
     sizes = array("q")
     for number, content in face_lines:
-        fields = content.split()
+        fields = content.split(None, MAX_FACE_CORNERS + 1)  # (a colour after the corners may stay unsplit)
         try:
             corners = int(fields[0])
             if corners < 0 or len(fields) < corners + 1:
                 raise ValueError
             indices.extend(map(int, fields[1:corners + 1]))
+        except OverflowError:  # an index beyond int64: no vertex of any file
+            huge = next(int(f) for f in fields[1:corners + 1] if not -2**63 <= int(f) < 2**63)
+            _raise_bad_face(len(sizes), huge, n_vertices, lambda k: f"line {number}")
         except (ValueError, IndexError):
+            if len(fields) > MAX_FACE_CORNERS + 1:
+                raise _too_many_corners(number) from None
             raise ParseError(f"expected a face 'n i1 ... in', found {content.strip()[:60]!r}",
                              where=f"line {number}") from None
         sizes.append(corners)
     if not sizes:
         return None
-    where = lambda k: f"line {lines[k]}"  # noqa: E731
-    return _checked_faces(_flat_polygons(indices, sizes, n_vertices, where), n_vertices, where)
+    return _checked_faces((np.array(indices, dtype=np.int64), np.array(sizes, dtype=np.int64)), n_vertices,
+                          lambda k: f"line {lines[k]}")
 
 
 def _obj_faces(lines_of_file: _Lines, n_vertices: int) -> np.ndarray | None:
@@ -1695,14 +1718,16 @@ def _obj_faces(lines_of_file: _Lines, n_vertices: int) -> np.ndarray | None:
     fanned = _obj_uniform_polygons(lines_of_file, n_vertices)
     if fanned is not None:
         return fanned if fanned.size else None
-    resolved: list[int] = []
-    sizes: list[int] = []
+    resolved = array("q")
+    sizes = array("q")
     seen = 0
     for number, content in lines_of_file:
-        words = content.split()
+        words = content.split(None, MAX_FACE_CORNERS + 1)
         if words[0] == "v":
             seen += 1
         elif words[0] == "f":
+            if len(words) > MAX_FACE_CORNERS + 1:
+                raise _too_many_corners(number)
             try:
                 indices = [int(word.split("/", 1)[0]) for word in words[1:]]
             except ValueError:
@@ -1732,6 +1757,8 @@ def _obj_uniform_polygons(lines: list[tuple[int, str]], n_vertices: int) -> np.n
         return np.empty((0, 3), dtype=np.int64)
     if any("-" in f for f in faces):
         return None
+    if _a_line_too_long_for_a_face(faces):
+        return None  # the general path names it
     if any("/" in f for f in faces):
         faces = _OBJ_TEXTURE_AND_NORMAL.sub("", "\n".join(faces)).split("\n")
     try:
@@ -1743,16 +1770,15 @@ def _obj_uniform_polygons(lines: list[tuple[int, str]], n_vertices: int) -> np.n
     return fan_triangles(table - 1)
 
 
-def _flat_polygons(indices: list[int], sizes: list[int], n_vertices: int, where: RowWhere
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Faces of mixed sizes read as one flat list of indices and their sizes, as int64 arrays (for
-    :func:`_checked_faces`); an index beyond int64 is named as the bad index it is."""
-    try:
-        return np.array(indices, dtype=np.int64), np.array(sizes, dtype=np.int64)
-    except OverflowError:
-        at = next(n for n, i in enumerate(indices) if not -2**63 <= i < 2**63)
-        _raise_bad_face(int(np.searchsorted(np.cumsum(sizes), at, side="right")), indices[at], n_vertices, where)
-        raise  # pragma: no cover - _raise_bad_face raises
+def _a_line_too_long_for_a_face(contents: list[str]) -> bool:
+    """Whether a line has more fields than a face may have corners: loadtxt would split all of it (a
+    number a field) before it found the rows unequal."""
+    return any(len(c) > 2 * MAX_FACE_CORNERS and len(c.split(None, MAX_FACE_CORNERS + 1)) > MAX_FACE_CORNERS + 1
+               for c in contents)
+
+
+def _too_many_corners(number: int) -> ParseError:
+    return ParseError(f"a face of more than {MAX_FACE_CORNERS} corners", where=f"line {number}")
 
 
 def _checked_faces(polygons: list[np.ndarray] | np.ndarray | tuple[np.ndarray, ...], n_vertices: int,

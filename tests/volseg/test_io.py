@@ -1697,3 +1697,25 @@ def test_a_text_of_more_columns_than_are_read_is_refused_at_once():
     names = cloud.properties.dtype.names
     assert len(names) == 256 and len(set(names)) == 256 and names[3:6] == ("a", "a_2", "a_3")
     np.testing.assert_array_equal(cloud.properties[names[-1]], np.arange(12) + 255.0)
+
+
+@pytest.mark.parametrize("fmt", ["off", "obj"])
+def test_a_face_of_more_corners_than_a_face_may_have_is_named_before_its_line_is_split(fmt):
+    """A face line of 4·10⁶ corners (the limit is 65 536): the vertices stay, the faces are unread with the
+    line named, and splitting the line costs no string a corner (about 30 times the file)."""
+    n = 4_000_000
+    if fmt == "off":
+        data = b"OFF\n3 2 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n%d " % n + b"0 " * n + b"\n"
+        line = 7
+    else:
+        data = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf " + b"1 " * n + b"\n"
+        line = 5
+    tracemalloc.start()
+    try:
+        cloud = read_cloud(data, fmt)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert cloud.faces is None and cloud.faces_unread == f"a face of more than 65536 corners (line {line})"
+    np.testing.assert_array_equal(cloud.points[:3], [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert peak < 12 * len(data), (peak, len(data))
