@@ -1468,7 +1468,7 @@ def _read_ptx(data: bytes, max_points: int | None):
     return _as_points(table[:, :3]), _leica_properties(table, scan), lambda i: f"line {line_numbers[i]}"
 
 
-def _ptx_matrix(lines: list[tuple[int, str]]) -> np.ndarray:
+def _ptx_matrix(lines: _Lines) -> np.ndarray:
     matrix = []
     for number, content in lines:
         fields = content.split()
@@ -1748,7 +1748,7 @@ def _obj_faces(lines_of_file: _Lines, n_vertices: int) -> np.ndarray | None:
     return fan_polygons(np.array(resolved, dtype=np.int64), np.array(sizes, dtype=np.int64)) if sizes else None
 
 
-def _obj_uniform_polygons(lines: list[tuple[int, str]], n_vertices: int) -> np.ndarray | None:
+def _obj_uniform_polygons(lines: _Lines, n_vertices: int) -> np.ndarray | None:
     """The fast path of :func:`_obj_faces`: every face ``f i j k …`` of as many positive indices as
     the others (each perhaps with its ``/vt/vn``: triangles, or quads), read at once and fanned; None
     when faces have different numbers of corners or relative indices (the general path)."""
