@@ -422,6 +422,10 @@ class _Lines:
     def __iter__(self):
         return zip(self.numbers, self.contents)
 
+    def extend(self, other: "_Lines") -> None:
+        self.numbers.extend(other.numbers)
+        self.contents.extend(other.contents)
+
 
 #: Characters of text that :func:`_significant_lines` splits at a time (after a newline).
 _LINES_CHUNK = 1 << 20
@@ -1367,12 +1371,12 @@ def _count_line(content: str, number: int, what: str) -> int:
     return int(fields[0])
 
 
-def _leica_table(rows: list[tuple[int, str]], fmt: str) -> np.ndarray:
+def _leica_table(rows: _Lines, fmt: str) -> np.ndarray:
     """The rows' numbers, one row per line, all with the same 3, 4, 6 or 7 columns."""
     if not rows:
         return np.empty((0, 3))
     try:
-        table = np.loadtxt([content for _, content in rows], dtype=np.float64, comments=None, ndmin=2)
+        table = np.loadtxt(rows.contents, dtype=np.float64, comments=None, ndmin=2)
     except ValueError as exc:
         raise _locate_vertex_error(rows, exc, fmt, "x y z [intensity] [r g b]") from exc
     if table.shape[1] not in _LEICA_COLUMNS:
@@ -1405,7 +1409,7 @@ def _read_pts(data: bytes, max_points: int | None):
     lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 2, "the PTS"))  # a count line a point at most
     if lines and len(lines[0][1].split()) != 1:
         return _read_text_columns(data, max_points)
-    rows, k, total = [], 0, 0
+    rows, k, total = _Lines(array("q"), []), 0, 0
     while k < len(lines):
         number, content = lines[k]
         count = _count_line(content, number, "a PTS block's point count")
@@ -1415,10 +1419,10 @@ def _read_pts(data: bytes, max_points: int | None):
         if len(block) < count:
             raise ParseError(f"truncated PTS: the block at line {number} announces {count} points but "
                              f"{len(block)} rows follow", where=f"line {number}")
-        rows += block
+        rows.extend(block)
         k += 1 + count
     table = _leica_table(rows, "PTS")
-    line_numbers = np.array([number for number, _ in rows])
+    line_numbers = np.asarray(rows.numbers)
     return _as_points(table[:, :3]), _leica_properties(table), lambda i: f"line {line_numbers[i]}"
 
 
@@ -1435,7 +1439,7 @@ def _read_ptx(data: bytes, max_points: int | None):
     ``0 0 0``, are left out.
     """
     lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 1 + _PTX_HEADER_LINES, "the PTX"))
-    rows, transforms, sizes, k, total = [], [], [], 0, 0
+    rows, transforms, sizes, k, total = _Lines(array("q"), []), [], [], 0, 0
     while k < len(lines):
         header = lines[k:k + _PTX_HEADER_LINES]
         if len(header) < _PTX_HEADER_LINES:
@@ -1451,7 +1455,7 @@ def _read_ptx(data: bytes, max_points: int | None):
         if len(block) < count:
             raise ParseError(f"truncated PTX: the scan at line {header[0][0]} has {columns} × {grid_rows} = {count} "
                              f"points but {len(block)} rows follow", where=f"line {header[0][0]}")
-        rows += block
+        rows.extend(block)
         transforms.append(matrix)
         sizes.append(count)
         k += _PTX_HEADER_LINES + count
@@ -1464,7 +1468,7 @@ def _read_ptx(data: bytes, max_points: int | None):
         for matrix, start, end in zip(transforms, ends - sizes, ends):
             table[start:end, :3] = table[start:end, :3] @ matrix[:3, :3] + matrix[3, :3]
     table, scan = table[present], scan[present]
-    line_numbers = np.array([number for number, _ in rows])[present]
+    line_numbers = np.asarray(rows.numbers)[present]
     return _as_points(table[:, :3]), _leica_properties(table, scan), lambda i: f"line {line_numbers[i]}"
 
 
