@@ -13,8 +13,9 @@ are read with their faces, which are checked for gaps in the sampling (none here
 on the sphere, 10⁶ of them); ``--mesh vertices`` reads the vertices alone.  The three *quads* rows
 are meshes of N/4 quads of distinct corners (plyfile's PLY, numpy's OFF and OBJ text), fanned into
 triangles as they are read; the three *mixed* rows meshes of triangles, quads and pentagons in turn
-(N/4 polygons, each vertex in one), which are not read as one array; and a PLY of the vertices and
-64 N polygons of no corners, rows that make no triangle.
+(N/4 polygons, each vertex in one), which are not read as one array; a PLY of N/3 triangles with a
+colour each (a face element of a list and scalars, as MeshLab writes it); and a PLY of the vertices
+and 64 N polygons of no corners, rows that make no triangle.
 """
 
 from __future__ import annotations
@@ -120,6 +121,17 @@ def _mixed(points) -> list[np.ndarray]:
     return polygons
 
 
+def _ply_coloured_faces(points, intensity) -> bytes:
+    """N/3 triangles of distinct corners, each with a colour (red green blue), as MeshLab writes them."""
+    import plyfile
+
+    n = len(points) // 3
+    face = np.empty(n, dtype=[("vertex_indices", "<i4", (3,)), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    face["vertex_indices"] = np.arange(3 * n).reshape(-1, 3)
+    face["red"], face["green"], face["blue"] = 200, 120, 40
+    return _ply_mesh(points, plyfile.PlyElement.describe(face, "face"))
+
+
 def _ply_mixed(points, intensity) -> bytes:
     import plyfile
 
@@ -217,7 +229,8 @@ WRITERS = {
     "ply (binary)": (_ply, "ply"), "npy": (_npy, "npy"), "xyz (text)": (_xyz, "xyz"), "obj": (_obj, "obj"),
     "stl (binary)": (_stl, "stl"), "ply (binary, quads)": (_ply_quads, "ply"), "off (quads)": (_off_quads, "off"),
     "obj (quads)": (_obj_quads, "obj"), "ply (binary, mixed)": (_ply_mixed, "ply"), "off (mixed)": (_off_mixed, "off"),
-    "obj (mixed)": (_obj_mixed, "obj"), "ply (binary, 64 N empty faces)": (_ply_empty_faces, "ply"),
+    "obj (mixed)": (_obj_mixed, "obj"), "ply (binary, coloured faces)": (_ply_coloured_faces, "ply"),
+    "ply (binary, 64 N empty faces)": (_ply_empty_faces, "ply"),
     "pcd (ascii)": (_pcd("ascii"), "pcd"), "pcd (binary)": (_pcd("binary"), "pcd"),
     "pcd (binary_compressed)": (_pcd("binary_compressed"), "pcd"), "las": (_las(False), "las"),
     "laz": (_las(True), "laz"), "e57": (_e57, "e57"), "pts": (_pts, "pts"), "ptx": (_ptx, "ptx"),

@@ -1539,62 +1539,75 @@ def _ply_faces(header: plyfile.PlyData, data: bytes, body_offset: int, n_vertice
 
 def _ply_polygons(header: plyfile.PlyData, data: bytes, body_offset: int, fi: int
                   ) -> np.ndarray | tuple[np.ndarray, ...] | None:
-    """The fast paths of :func:`_ply_faces`, for a face element of one list property (plyfile reads
-    lists row by row: 1 s for the horse's 97k faces).  Rows that all have the first row's number
-    k ≥ 3 of corners (triangles, or quads) are read as one (F, k) array; rows of mixed sizes as
-    (flat indices, sizes), in a binary file with the rows they come from (:func:`_ply_binary_mixed`).  None for any other layout, or a damaged table: plyfile's path then says
-    what is wrong."""
+    """The fast paths of :func:`_ply_faces`, for a face element of one list property and any scalar
+    properties before or after it (a face colour, as MeshLab writes it; plyfile reads lists row by
+    row: 1 s for the horse's 97k faces).  Rows that all have the first row's number k ≥ 3 of corners
+    (triangles, or quads) are read as one (F, k) array; rows of mixed sizes as (flat indices, sizes),
+    in a binary file with the rows they come from (:func:`_ply_binary_mixed`).  None for any other
+    layout, or a damaged table: plyfile's path then says what is wrong."""
     face = header.elements[fi]
-    if len(face.properties) != 1 or any(_has_list(e) for e in header.elements[:fi]):
+    lists = [k for k, p in enumerate(face.properties) if isinstance(p, plyfile.PlyListProperty)]
+    if len(lists) != 1 or any(_has_list(e) for e in header.elements[:fi]):
         return None
+    order = header.byte_order
+    before, after = ([np.dtype(order + p.val_dtype) for p in part]
+                     for part in (face.properties[:lists[0]], face.properties[lists[0] + 1:]))
     if header.text:
+        if any(t.kind == "f" for t in before + after):  # (integer columns only: loadtxt reads them as int64)
+            return None
         lines = [line for line in data[body_offset:].splitlines() if line and not line.isspace()]
         first = sum(e.count for e in header.elements[:fi])
         rows = lines[first:first + face.count]
         if len(rows) != face.count:
             return None
-        uniform = _ply_ascii_uniform(rows)
-        return uniform if uniform is not None else _ply_ascii_mixed(rows)
-    order = header.byte_order
+        uniform = _ply_ascii_uniform(rows, len(before), len(after))
+        return uniform if uniform is not None else _ply_ascii_mixed(rows, len(before), len(after))
     offset = body_offset + sum(e.count * e.dtype(order).itemsize for e in header.elements[:fi])
-    count_type, index_type = (np.dtype(t) for t in face.properties[0].list_dtype(order))
-    uniform = _ply_binary_uniform(data, offset, face.count, count_type, index_type)
-    return uniform if uniform is not None else _ply_binary_mixed(data, offset, face.count, count_type, index_type)
+    count_type, index_type = (np.dtype(t) for t in face.properties[lists[0]].list_dtype(order))
+    uniform = _ply_binary_uniform(data, offset, face.count, count_type, index_type, before, after)
+    if uniform is not None:
+        return uniform
+    return _ply_binary_mixed(data, offset, face.count, count_type, index_type,
+                             sum(t.itemsize for t in before), sum(t.itemsize for t in after))
 
 
-def _ply_ascii_uniform(rows: list[bytes]) -> np.ndarray | None:
+def _ply_ascii_uniform(rows: list[bytes], before: int, after: int) -> np.ndarray | None:
+    """Rows ``[before scalars] k i1 … ik [after scalars]`` of one k, read at once."""
     try:  # rows of unequal length raise; so do rows that are no integers
         table = np.loadtxt(rows, dtype=np.int64, comments=None, ndmin=2)
     except ValueError:
         return None
-    k = table.shape[1] - 1
-    return table[:, 1:] if k >= 3 and np.all(table[:, 0] == k) else None
+    k = table.shape[1] - 1 - before - after
+    return table[:, before + 1:before + 1 + k] if k >= 3 and np.all(table[:, before] == k) else None
 
 
-def _ply_ascii_mixed(rows: list[bytes]) -> tuple[np.ndarray, np.ndarray] | None:
-    indices: list[int] = []
-    sizes: list[int] = []
+def _ply_ascii_mixed(rows: list[bytes], before: int, after: int) -> tuple[np.ndarray, np.ndarray] | None:
+    indices = array("q")
+    sizes = array("q")
     try:
         for row in rows:
-            fields = row.split(None, MAX_FACE_CORNERS + 1)
-            size = int(fields[0])
-            if size < 0 or size > MAX_FACE_CORNERS or len(fields) != size + 1:
+            fields = row.split(None, before + MAX_FACE_CORNERS + 1 + after)
+            size = int(fields[before])
+            if size < 0 or size > MAX_FACE_CORNERS or len(fields) != before + size + 1 + after:
                 return None
-            indices.extend(map(int, fields[1:]))
+            indices.extend(map(int, fields[before + 1:before + 1 + size]))
             sizes.append(size)
         return np.array(indices, dtype=np.int64), np.array(sizes, dtype=np.int64)
     except (ValueError, IndexError, OverflowError):
         return None
 
 
-def _ply_binary_uniform(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype
-                        ) -> np.ndarray | None:
-    if len(data) - offset < count_type.itemsize:
+def _ply_binary_uniform(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype,
+                        before: list[np.dtype] = (), after: list[np.dtype] = ()) -> np.ndarray | None:
+    """Rows of one size k read as one structured array (the scalars beside the list included)."""
+    skip = sum(t.itemsize for t in before)
+    if len(data) - offset < skip + count_type.itemsize:
         return None
-    k = int(np.frombuffer(data, dtype=count_type, count=1, offset=offset)[0])
+    k = int(np.frombuffer(data, dtype=count_type, count=1, offset=offset + skip)[0])
     if k < 3:
         return None
-    dtype = np.dtype([("n", count_type), ("i", index_type, (k,))])
+    dtype = np.dtype([(f"b{j}", t) for j, t in enumerate(before)] + [("n", count_type), ("i", index_type, (k,))]
+                     + [(f"a{j}", t) for j, t in enumerate(after)])
     if len(data) - offset < count * dtype.itemsize:
         return None
     table = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
@@ -1602,8 +1615,8 @@ def _ply_binary_uniform(data: bytes, offset: int, count: int, count_type: np.dty
     return table["i"].astype(np.int64) if np.all(table["n"] == k) else None
 
 
-def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype, index_type: np.dtype,
+                      before: int = 0, after: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Rows of mixed sizes: one step per row to find where the next begins, the indices gathered at once.
 
     A row's size says where the next row starts, so the rows are found one after the other; where
@@ -1611,46 +1624,48 @@ def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype
     operation per probe (doubling), so long runs — a mesh of quads with a few triangles, or a file of
     millions of empty polygons — cost a few operations rather than a step each.  Rows of fewer than
     three corners give no triangle and are not kept, so what is kept is bounded by the bytes the
-    rows of three corners take, whatever the count: (flat indices, sizes, row numbers) of the others."""
+    rows of three corners take, whatever the count: (flat indices, sizes, row numbers) of the others.
+    ``before`` and ``after`` are the bytes of the scalar properties before and after the list in a row."""
     count_size, index_size = count_type.itemsize, index_type.itemsize
-    if count * count_size > len(data) - offset:  # a count the file cannot hold: nothing to allocate for it
+    fixed = before + count_size + after  # a row's bytes besides its indices
+    if count * fixed > len(data) - offset:  # a count the file cannot hold: nothing to allocate for it
         return None
     byteorder = "big" if count_type.byteorder == ">" else "little"
     signed = count_type.kind == "i"
-    capacity = min(count, (len(data) - offset) // (count_size + 3 * index_size))
+    capacity = min(count, (len(data) - offset) // (fixed + 3 * index_size))
     starts = np.empty(capacity, dtype=np.int64)
     sizes = np.empty(capacity, dtype=np.int64)
     rows = np.empty(capacity, dtype=np.int64)
     at, end, row, kept, run, previous = offset, len(data), 0, 0, 0, -1
     while row < count:
-        if at + count_size > end:
+        if at + before + count_size > end:
             return None
-        size = data[at] if count_size == 1 and not signed else int.from_bytes(
-            data[at:at + count_size], byteorder, signed=signed)
+        size = data[at + before] if count_size == 1 and not signed else int.from_bytes(
+            data[at + before:at + before + count_size], byteorder, signed=signed)
         if size < 0:
             return None
-        step = count_size + size * index_size
+        step = fixed + size * index_size
         run = run + 1 if size == previous else 1
         previous = size
         if size >= 3:
             if kept == capacity:  # a row beyond the data: damaged
                 return None
-            starts[kept], sizes[kept], rows[kept] = at + count_size, size, row
+            starts[kept], sizes[kept], rows[kept] = at + before + count_size, size, row
             kept += 1
         at += step
         row += 1
         probe = 64
         while run >= _RUN and row < count:  # the rows from `at` on, `step` bytes apart, while they keep `size`
-            n = min(probe, count - row, (end - at - count_size) // step + 1)
+            n = min(probe, count - row, (end - at - before - count_size) // step + 1)
             if n <= 0:
                 break
-            counts = np.ndarray((n,), dtype=count_type, buffer=data, offset=at, strides=(step,))
+            counts = np.ndarray((n,), dtype=count_type, buffer=data, offset=at + before, strides=(step,))
             other = np.flatnonzero(counts != size)
             same = int(other[0]) if other.size else n
             if size >= 3:
                 if kept + same > capacity:
                     return None
-                starts[kept:kept + same] = at + count_size + step * np.arange(same)
+                starts[kept:kept + same] = at + before + count_size + step * np.arange(same)
                 sizes[kept:kept + same] = size
                 rows[kept:kept + same] = row + np.arange(same)
                 kept += same

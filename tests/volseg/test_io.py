@@ -1719,3 +1719,29 @@ def test_a_face_of_more_corners_than_a_face_may_have_is_named_before_its_line_is
     assert cloud.faces is None and cloud.faces_unread == f"a face of more than 65536 corners (line {line})"
     np.testing.assert_array_equal(cloud.points[:3], [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
     assert peak < 12 * len(data), (peak, len(data))
+
+
+@pytest.mark.parametrize("text", [False, True])
+@pytest.mark.parametrize("byte_order", ["<", ">"])
+@pytest.mark.parametrize("sizes", [[3] * 40, [3, 4, 5] * 14 + [4] * 30])
+@pytest.mark.parametrize("layout", [
+    [("vertex_indices", "O"), ("red", "u1"), ("green", "u1"), ("blue", "u1")],  # MeshLab's face colours
+    [("flags", "<i4"), ("vertex_indices", "O"), ("quality", "<f4")],  # scalars on both sides, a float
+])
+def test_ply_faces_with_scalar_properties_beside_the_list(text, byte_order, sizes, layout, monkeypatch):
+    """Face rows with a colour or flags beside their corners are read without plyfile (but an ASCII
+    float, which plyfile reads), and give the fan of their corners."""
+    rng = np.random.default_rng(len(sizes))
+    polygons = [rng.choice(60, size=k, replace=False) for k in sizes]
+    face_table = np.empty(len(polygons), dtype=layout)
+    face_table["vertex_indices"] = polygons
+    for name, kind in layout:
+        if kind != "O":
+            face_table[name] = rng.integers(0, 200, len(polygons))
+    buffer = io.BytesIO()
+    plyfile.PlyData([plyfile.PlyElement.describe(_vertex_table(_cloud(60)), "vertex"),
+                     plyfile.PlyElement.describe(face_table, "face", val_types={"vertex_indices": "i4"})],
+                    text=text, byte_order=byte_order).write(buffer)
+    if not (text and any(kind == "<f4" for _, kind in layout)):
+        monkeypatch.setattr(plyfile.PlyData, "read", lambda *a, **k: pytest.fail("plyfile read the faces"))
+    np.testing.assert_array_equal(read_cloud(buffer.getvalue()).faces, _hand_fan(polygons))
