@@ -46,7 +46,8 @@ import numpy.lib.recfunctions as rfn
 import plyfile
 
 from .errors import DegenerateInput, InputError, LimitExceeded, ParseError, UnsupportedFormat, VolsegError
-from .sampling import DEFAULT_MAX_SURFACE_SAMPLES, fan_polygons, fan_triangles, ragged_polygons, surface_gap_samples
+from .sampling import (DEFAULT_MAX_SURFACE_SAMPLES, fan_polygons, fan_triangles, ragged_polygons, ranks_in_groups,
+                       surface_gap_samples)
 
 log = logging.getLogger(__name__)
 
@@ -441,12 +442,8 @@ def _significant_lines(text: str, max_lines: int | None = None, limit: Callable[
     largest file the limits let through.  The text is split a chunk at a time, cut after a newline,
     so the line numbers are those of ``text.splitlines()``."""
     numbers, contents = array("q"), []
-    start, base, counted = 0, 0, 0
-    while start < len(text):
-        end = text.find("\n", start + _LINES_CHUNK)
-        end = len(text) if end < 0 else end + 1
-        chunk = text[start:end]
-        lines = chunk.splitlines()
+    base, counted = 0, 0
+    for chunk, lines in _line_chunks(text):
         if "#" not in chunk and all(map(str.strip, lines)):  # every line a line of data: taken at once
             kept = len(lines)
             if max_lines is None or counted + kept <= max_lines:
@@ -466,11 +463,24 @@ def _significant_lines(text: str, max_lines: int | None = None, limit: Callable[
         if max_lines is not None and counted > max_lines:
             contents.clear()  # from here on the lines are only counted
         base += len(lines)
-        start = end
     if max_lines is not None and counted > max_lines:
         raise LimitExceeded(limit(counted) if limit else f"the input has {counted} lines of data, more than "
                             f"the limit of {max_lines}", where="file")
     return _Lines(numbers, contents)
+
+
+def _line_chunks(text):
+    """(chunk, ``chunk.splitlines()``) of a text (str or bytes) about :data:`_LINES_CHUNK` long, each cut
+    after a newline, so that the lines of the chunks are those of the whole and at most one chunk's are
+    held at a time."""
+    newline = "\n" if isinstance(text, str) else b"\n"
+    start = 0
+    while start < len(text):
+        end = text.find(newline, start + _LINES_CHUNK)
+        end = len(text) if end < 0 else end + 1
+        chunk = text[start:end]
+        yield chunk, chunk.splitlines()
+        start = end
 
 
 #: Most columns a text of columns may have: x y z and the points' properties (scanner exports have a
@@ -628,13 +638,9 @@ def _read_ply_ascii_vertices(header: plyfile.PlyData, vi: int, data: bytes, body
 
 def _count_nonblank_lines(body: bytes) -> int:
     """The lines of ``body`` that are not blank, counted a chunk at a time (nothing is kept)."""
-    count, start = 0, 0
-    while start < len(body):
-        end = body.find(b"\n", start + _LINES_CHUNK)
-        end = len(body) if end < 0 else end + 1
-        lines = body[start:end].splitlines()
+    count = 0
+    for _, lines in _line_chunks(body):
         count += len(lines) if all(map(bytes.strip, lines)) else sum(1 for line in lines if line.strip())
-        start = end
     return count
 
 
@@ -766,8 +772,9 @@ def _read_text_columns(data: bytes, max_points: int | None):
     lines = _significant_lines(_decode_text(data), **_line_limit(max_points, 1, "the text"))
     if not lines:
         raise ParseError("no data lines (the text is empty or only comments)", where="file")
-    _check_columns(*lines[0], _detect_delimiter(lines[0][1]))
-    first_fields = _split_fields(lines[0][1], _detect_delimiter(lines[0][1]))
+    first_delimiter = _detect_delimiter(lines[0][1])
+    _check_columns(*lines[0], first_delimiter)
+    first_fields = _split_fields(lines[0][1], first_delimiter)
     names, header_line = None, None
     if not all(_is_number(f) for f in first_fields[:3]):
         header_line, header_content = lines[0]
@@ -776,8 +783,8 @@ def _read_text_columns(data: bytes, max_points: int | None):
             raise ParseError("only a header line, no data rows", where=f"line {header_line}")
     # The data decide the separator; a header may use the same one or its own.
     delimiter = _detect_delimiter(lines[0][1])
-    _check_columns(*lines[0], delimiter)
-    if header_line is not None:
+    if header_line is not None:  # (else lines[0] is the line checked above)
+        _check_columns(*lines[0], delimiter)
         names = _split_fields(header_content, delimiter)
         if len(names) == 1:
             names = first_fields
@@ -1678,8 +1685,7 @@ def _ply_binary_mixed(data: bytes, offset: int, count: int, count_type: np.dtype
         return None
     starts, sizes, rows = starts[:kept], sizes[:kept], rows[:kept]
     # every index's first byte, then its bytes side by side, read as the index type
-    first_byte = np.repeat(starts, sizes) + index_size * (
-        np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+    first_byte = np.repeat(starts, sizes) + index_size * ranks_in_groups(sizes)
     raw = np.frombuffer(data, dtype=np.uint8)[first_byte[:, None] + np.arange(index_size)]
     return np.ascontiguousarray(raw).view(index_type).reshape(-1).astype(np.int64), sizes, rows
 

@@ -210,9 +210,16 @@ def fan_polygons(indices: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     per_polygon = np.maximum(sizes - 2, 0)  # its number of triangles
     polygon = np.repeat(np.arange(sizes.size), per_polygon)
     # the k-th triangle of a polygon (k = 1 … size - 2) is (i0, ik, ik+1)
-    k = np.arange(polygon.size) - np.repeat(np.cumsum(per_polygon) - per_polygon, per_polygon) + 1
+    k = ranks_in_groups(per_polygon) + 1
     first = starts[polygon]
     return np.stack([indices[first], indices[first + k], indices[first + k + 1]], axis=1)
+
+
+def ranks_in_groups(sizes: np.ndarray) -> np.ndarray:
+    """0, 1, …, s − 1 for every group of ``sizes`` in turn: each element's place in its group, for
+    groups of consecutive elements (int64, ``sizes.sum()`` of them)."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    return np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
 
 
 def _far_from_every_vertex(tree: cKDTree, candidates: np.ndarray, reach: float) -> np.ndarray:
