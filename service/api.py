@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import email.message
+import hashlib
 import io
 import json
 import logging
@@ -192,18 +193,51 @@ def _media_type(value: str | None) -> str:
     return (value or "").split(";", 1)[0].strip().lower()
 
 
-def _cloud_view(cloud_id: str, meta: dict) -> dict:
+def _cloud_view(cloud_id: str, meta: dict, upload: dict | None = None) -> dict:
+    """A cloud as its client uploaded it: the points' facts from the cloud's ``meta``, the file's
+    name, format and properties (and when) from the client's ``upload`` (:func:`_client_upload`;
+    None for a cloud stored before uploads were kept, whose meta held its first upload's)."""
+    source = meta if upload is None else upload
     return {
         "id": cloud_id,
         "points": int(meta["points"]),
         "bbox": meta["bbox"],
-        "format": meta.get("format", "unknown"),
-        "filename": meta.get("filename"),
-        "properties": list(meta.get("properties", [])),
+        "format": source.get("format", "unknown"),
+        "filename": source.get("filename"),
+        "properties": list(source.get("properties", [])),
         "mesh": _mesh_view(meta),
-        "created_at": _iso(meta.get("created_at", 0.0)),
+        "created_at": _iso(meta.get("created_at", 0.0) if upload is None else upload["at"]),
         "links": {"self": f"/v1/clouds/{cloud_id}"},
     }
+
+
+def _upload_owner(svc: Services, owner: str | None) -> str:
+    """Whose upload record to read or write: the client's name with API keys on, "" without."""
+    return (owner or "") if _keys_on(svc) else ""
+
+
+def _client_upload(svc: Services, cloud_id: str, owner: str | None) -> dict | None:
+    """The client's latest upload of the cloud: its meta (``format``, ``filename``, ``properties``,
+    ``key``) and ``at``, the time of the upload; None where none is recorded or stored."""
+    found = svc.jobs.cloud_upload(cloud_id, _upload_owner(svc, owner))
+    if found is None:
+        return None
+    key, at = found
+    try:
+        return {**svc.store.meta("uploads", key), "key": key, "at": at}
+    except ArtifactNotFound:
+        return None
+
+
+def upload_key(cloud_id: str, fmt: str, filename: str | None, properties: np.ndarray | None) -> str:
+    """The content key of an upload: its cloud, its file's format and name, and its properties' bytes."""
+    digest = hashlib.sha256(b"volseg-upload/1\0")
+    description = {"cloud": cloud_id, "format": fmt, "filename": filename,
+                   "properties": None if properties is None else properties.dtype.descr}
+    digest.update(json.dumps(description, sort_keys=True).encode("utf-8"))
+    if properties is not None:
+        digest.update(np.ascontiguousarray(properties).tobytes())
+    return digest.hexdigest()
 
 
 def _mesh_view(meta: dict) -> dict | None:
@@ -238,25 +272,21 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
         except DegenerateInput as exc:
             raise _explain_outliers(cloud.points, exc) from None
     cid = cloud_id(cloud.points, cloud.faces)
+    name = _safe_name(filename) if filename else None
+    props, names = None, []
+    if cloud.properties is not None and cloud.properties.dtype.names:
+        names = [n for n in cloud.properties.dtype.names if not cloud.properties.dtype[n].hasobject]
+        props = np.ascontiguousarray(cloud.properties[names]) if names else None
     if not svc.store.exists("clouds", cid):
+        # the points (and a mesh's triangles) are the cloud, shared by everyone who uploads them;
+        # the file's name, format and properties are the upload's, stored apart below
         arrays = {"points": np.ascontiguousarray(cloud.points, dtype=np.float64)}
         if cloud.faces is not None:
             arrays["faces"] = cloud.faces  # for the labelled mesh (labels.ply, face-labels)
-        props = cloud.properties
-        names: list[str] = []
-        if props is not None and props.dtype.names:
-            keep = [n for n in props.dtype.names if not props.dtype[n].hasobject]
-            if keep:
-                props = np.ascontiguousarray(props[keep])
-                arrays["properties"] = props
-                names = list(keep)
         pts = cloud.points
         meta = {
             "points": int(pts.shape[0]),
             "bbox": {"min": [float(v) for v in pts.min(axis=0)], "max": [float(v) for v in pts.max(axis=0)]},
-            "format": cloud.format,
-            "filename": _safe_name(filename) if filename else None,
-            "properties": names,
             "created_at": time.time(),
             "faces": cloud.faces is not None,  # its triangles are stored beside the points (older clouds have none)
             "mesh": {
@@ -267,18 +297,27 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
                 "faces_unread": cloud.faces_unread,
             } if cloud.triangles or cloud.faces_unread else None,
         }
-        try:
-            svc.store.put("clouds", cid, arrays, meta)
-        except OSError as exc:  # disk full, store unmounted: the infrastructure, not the client
-            raise Problem(
-                503,
-                f"the artifact store cannot be written ({exc.strerror or exc}); try again later",
-                code="store_unavailable",
-                headers={"Retry-After": "30"},
-            ) from None
+        _put(svc, "clouds", cid, arrays, meta)
+    key = upload_key(cid, cloud.format, name, props)
+    if not svc.store.exists("uploads", key):
+        _put(svc, "uploads", key, {} if props is None else {"properties": props},
+             {"cloud": cid, "format": cloud.format, "filename": name, "properties": names})
+    svc.jobs.set_cloud_upload(cid, _upload_owner(svc, owner), key, time.time())
     if owner is not None and _keys_on(svc):
         svc.jobs.add_cloud_owner(cid, owner)
-    return _cloud_view(cid, svc.store.meta("clouds", cid))
+    return _cloud_view(cid, svc.store.meta("clouds", cid), _client_upload(svc, cid, owner))
+
+
+def _put(svc: Services, kind: str, key: str, arrays: dict, meta: dict) -> None:
+    try:
+        svc.store.put(kind, key, arrays, meta)
+    except OSError as exc:  # disk full, store unmounted: the infrastructure, not the client
+        raise Problem(
+            503,
+            f"the artifact store cannot be written ({exc.strerror or exc}); try again later",
+            code="store_unavailable",
+            headers={"Retry-After": "30"},
+        ) from None
 
 
 def list_upload(svc: Services, cloud_id: str, owner: str) -> None:
@@ -486,9 +525,10 @@ def get_cloud(cloud_id: CloudId, svc: Svc, request: Request) -> dict:
     if _keys_on(svc) and not svc.jobs.owns_cloud(cloud_id, client_of(request).owner):
         raise Problem(404, f"no cloud {cloud_id}", code="not_found")
     try:
-        return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
+        meta = svc.store.meta("clouds", cloud_id)
     except ArtifactNotFound:
         raise Problem(404, f"no cloud {cloud_id}", code="not_found") from None
+    return _cloud_view(cloud_id, meta, _client_upload(svc, cloud_id, client_of(request).owner))
 
 
 # --------------------------------------------------------------------------- lists
@@ -584,11 +624,12 @@ def list_clouds(svc: Svc, limit: Limit = PAGE_DEFAULT, cursor: Cursor = None) ->
         if keys_on and not svc.jobs.owns_cloud(cloud_id, svc.client.owner):
             return GONE  # the garbage collection removed it (and its owners)
         try:
-            return _cloud_view(cloud_id, svc.store.meta("clouds", cloud_id))
+            meta = svc.store.meta("clouds", cloud_id)
         except ArtifactNotFound:
             return GONE
         except CorruptArtifact:
             return None  # quarantined on the next read of its arrays; not the list's to drop
+        return _cloud_view(cloud_id, meta, _client_upload(svc, cloud_id, svc.client.owner))
 
     clouds, nxt = _page(svc, "clouds", after, limit, view, {})
     return JSONResponse({"clouds": clouds, "next": nxt})
@@ -728,7 +769,11 @@ def enqueue(
     sk = segmentation_key(ek, spec.segmentation)
     job_id = new_job_id()
     owner = client.owner if (client is not None and _keys_on(svc)) else ""
-    svc.jobs.touch_artifacts([("clouds", cloud_id), ("grid", gk), ("eigen", ek), ("segmentation", sk)])
+    # the upload the client last made of the cloud: its file's name and properties are the job's
+    upload = svc.jobs.cloud_upload(cloud_id, owner)
+    upload_id = upload[0] if upload is not None else ""
+    svc.jobs.touch_artifacts([("clouds", cloud_id), ("grid", gk), ("eigen", ek), ("segmentation", sk)]
+                             + ([("uploads", upload_id)] if upload_id else []))
     svc.jobs.create(
         job_id,
         cloud_id,
@@ -737,6 +782,7 @@ def enqueue(
         filename,
         owner=owner,
         estimate=estimate,
+        upload=upload_id,
     )
     limit = svc.settings.max_active_jobs_per_client
     if client is not None:
@@ -1163,14 +1209,26 @@ def get_segmentation(job_id: JobId, svc: Svc, request: Request) -> dict:
 
 
 def _download_stem(svc: Services, rec: JobRecord) -> str:
+    """The stem of a job's downloads: the name of the file the job was submitted with, else of the
+    upload of the cloud it was submitted on, else (records made before uploads were kept) the
+    cloud's first upload's, else "cloud"."""
     name = rec.filename
     if not name:
         try:
-            name = svc.store.meta("clouds", rec.cloud_id).get("filename")
+            name = (svc.store.meta("uploads", rec.upload) if rec.upload else
+                    svc.store.meta("clouds", rec.cloud_id)).get("filename")
         except Exception:
             name = None
     stem = _safe_name(name).rsplit(".", 1)[0] if name else "cloud"
     return stem or "cloud"
+
+
+def _job_properties(svc: Services, rec: JobRecord, cloud) -> np.ndarray | None:
+    """The per-point properties of the upload the job was submitted on (the cloud's own for a
+    record made before uploads were kept, when the cloud held its first upload's)."""
+    if not rec.upload:
+        return cloud.arrays.get("properties")
+    return _load(svc, "uploads", rec.upload).arrays.get("properties")  # (the job's record keeps it stored)
 
 
 @router.get(
@@ -1200,7 +1258,7 @@ def get_labels_ply(job_id: JobId, svc: Svc, request: Request, encoding: Literal[
     labels = art.arrays["labels"]
     cloud = _load(svc, "clouds", rec.cloud_id)
     data = labelled_ply_bytes(
-        cloud.arrays["points"], labels, cloud.arrays.get("properties"), binary=encoding == "binary",
+        cloud.arrays["points"], labels, _job_properties(svc, rec, cloud), binary=encoding == "binary",
         faces=cloud.arrays.get("faces"),
     )
     filename = f"{_download_stem(svc, rec)}-{rec.spec['segmentation']['regions']}-regions.ply"

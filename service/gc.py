@@ -4,9 +4,10 @@ What expires, and when (settings in docs/service.md, the policy in docs/hardenin
 
 * **Job records** expire by themselves: Redis drops ``<prefix>:job:<id>`` ``VOLSEG_JOB_TTL``
   seconds after its last status change (so a finished job lives that long after it finished).
-* **Artifacts** (uploaded clouds and the three stages' outputs) are deleted when no job record
-  references them — a queued, running *or* retained finished job protects its cloud and all
-  three of its stage keys — and neither their creation nor their last use by a job
+* **Artifacts** (uploaded clouds, the three stages' outputs, and uploads — what one upload of a
+  cloud brought besides its points) are deleted when no job record references them — a queued,
+  running *or* retained finished job protects its cloud, all three of its stage keys and its
+  upload; a stored cloud protects every client's latest upload of it — and neither their creation nor their last use by a job
   (``<prefix>:artifact-used``, written by ``POST /v1/jobs``) is more recent than
   ``VOLSEG_ARTIFACT_RETENTION`` seconds.  A cache entry still referenced by a live job is
   never deleted.  Just before deleting, the last use is read again, so a job submitted while
@@ -191,11 +192,16 @@ def collect(
             continue
         rep.jobs += 1
         referenced["clouds"].add(rec.cloud_id)
+        if rec.upload:
+            referenced["uploads"].add(rec.upload)
         for kind in ("grid", "eigen", "segmentation"):
             if rec.keys.get(kind):
                 referenced[kind].add(rec.keys[kind])
         if rec.status not in TERMINAL:
             live.append(rec)
+    # a stored cloud keeps every client's latest upload of it (its name, format and properties)
+    for cloud in store.keys("clouds"):
+        referenced["uploads"] |= jobs.cloud_upload_keys(cloud)
     rep.jobs_live = len(live)
     for rec, stage in find_lost(jobs, r, settings, live, now):
         rep.jobs_lost.append(rec.id)

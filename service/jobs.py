@@ -15,13 +15,17 @@ hash ``<prefix>:job:<id>`` with flat fields:
   ``failed``, ``cancelled``), ``<stage>.cached``, ``<stage>.seconds``,
   ``<stage>.progress``, ``<stage>.message``; internal: ``<stage>.attempts`` (starts),
   ``<stage>.worker`` (node and pid of the last start)
+* ``upload``: the key of the upload of its cloud the job was submitted on (its file's name and
+  per-point properties, for ``labels.ply``; empty for records made before uploads were kept)
 * ``owner`` (the API key's client name; empty without keys), ``estimate`` (JSON, the
   up-front estimate), ``heartbeat`` (Unix seconds; a computing or waiting stage writes it
   every few seconds — the garbage collection's evidence that a job is still alive)
 
 Beside the records: ``<prefix>:client:<h>:active`` (a sorted set of the client's queued or
 running job ids, for the per-client limit), ``<prefix>:cloud-owners:<cloud>`` (the set of
-clients that uploaded a cloud, when keys are on), ``<prefix>:artifact-used`` (a sorted
+clients that uploaded a cloud, when keys are on), ``<prefix>:cloud-uploads:<cloud>`` (a hash:
+each client's latest upload of the cloud — ``{"upload": key, "at": time}`` under its name, or
+under "" without keys), ``<prefix>:artifact-used`` (a sorted
 set: when each artifact was last asked for by a job, for the retention) and the indexes the
 lists walk (``GET /v1/jobs``, ``GET /v1/clouds``): ``<prefix>:index:<kind>:all`` and, per
 client, ``<prefix>:index:<kind>:owner:<h>`` — sorted sets of job or cloud ids scored by the
@@ -169,6 +173,7 @@ class JobRecord:
     owner: str = ""
     estimate: dict | None = None
     heartbeat: float | None = None
+    upload: str = ""
 
     @property
     def terminal(self) -> bool:
@@ -212,6 +217,7 @@ class JobStore:
         *,
         owner: str = "",
         estimate: dict | None = None,
+        upload: str = "",
     ) -> None:
         now = time.time()
         fields = {
@@ -227,6 +233,7 @@ class JobStore:
             "filename": filename or "",
             "owner": owner or "",
             "estimate": json.dumps(estimate) if estimate else "",
+            "upload": upload or "",
         }
         for s in STAGES:
             fields[f"{s}.status"] = "pending"
@@ -273,6 +280,7 @@ class JobStore:
             owner=h.get("owner") or "",
             estimate=json.loads(h["estimate"]) if h.get("estimate") else None,
             heartbeat=_f(h.get("heartbeat")),
+            upload=h.get("upload") or "",
         )
 
     def exist(self, job_ids) -> list[bool]:
@@ -383,7 +391,25 @@ class JobStore:
         return bool(self.r.sismember(f"{self.prefix}:cloud-owners:{cloud_id}", owner))
 
     def forget_cloud(self, cloud_id: str) -> None:
-        self.r.delete(f"{self.prefix}:cloud-owners:{cloud_id}")
+        self.r.delete(f"{self.prefix}:cloud-owners:{cloud_id}", f"{self.prefix}:cloud-uploads:{cloud_id}")
+
+    # ------------------------------------------------------------------ each client's upload of a cloud
+    def set_cloud_upload(self, cloud_id: str, owner: str, upload: str, when: float) -> None:
+        """Record ``upload`` as the client's latest upload of the cloud (``owner`` "" without keys)."""
+        self.r.hset(f"{self.prefix}:cloud-uploads:{cloud_id}", owner, json.dumps({"upload": upload, "at": when}))
+
+    def cloud_upload(self, cloud_id: str, owner: str) -> tuple[str, float] | None:
+        """(upload key, time) of the client's latest upload of the cloud, or None (none recorded:
+        a cloud stored before uploads were kept)."""
+        raw = self.r.hget(f"{self.prefix}:cloud-uploads:{cloud_id}", owner)
+        if not raw:
+            return None
+        value = json.loads(raw)
+        return value["upload"], float(value["at"])
+
+    def cloud_upload_keys(self, cloud_id: str) -> set[str]:
+        """The keys of every client's latest upload of the cloud (for the garbage collection)."""
+        return {json.loads(v)["upload"] for v in self.r.hvals(f"{self.prefix}:cloud-uploads:{cloud_id}")}
 
     # ------------------------------------------------------------------ artifacts' last use
     def touch_artifacts(self, refs: list[tuple[str, str]]) -> None:

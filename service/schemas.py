@@ -80,17 +80,22 @@ class Cloud(BaseModel):
     )
     points: int = Field(ge=1, description="Number of points.")
     bbox: BoundingBox = Field(description="Axis-aligned bounding box.")
-    format: str = Field(description="Format the cloud was first read from.")
-    filename: str | None = Field(None, description="Name of the first upload, if it had one.")
+    format: str = Field(
+        description="Format of the file of this client's latest upload of the cloud (the same points from "
+        "another file are the same cloud; the file's name, format and properties are the upload's)."
+    )
+    filename: str | None = Field(None, description="Name of the file of this client's latest upload, if it had one.")
     properties: list[str] = Field(
-        default_factory=list, description="Per-point properties kept (PLY vertex properties)."
+        default_factory=list,
+        description="Per-point properties of this client's latest upload, kept for the labelled PLY of "
+        "the jobs submitted on it (PLY vertex properties, LAS dimensions, ...).",
     )
     mesh: MeshSampling | None = Field(
         None,
         description="Of a mesh read with `?mesh=auto` (PLY with faces, OFF, OBJ, STL): its faces and the points "
         "added on them; null for a point cloud or `?mesh=vertices`.",
     )
-    created_at: datetime
+    created_at: datetime = Field(description="When this client last uploaded the cloud (the cloud lists' order).")
     links: dict[str, str]
 
 

@@ -31,8 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-#: The kinds of artifact: uploaded clouds and the outputs of the three stages.
-KINDS = ("clouds", "grid", "eigen", "segmentation")
+#: The kinds of artifact: uploaded clouds, the outputs of the three stages, and what one upload of a
+#: cloud brought besides its points (its file's name and format, its per-point properties), which
+#: is the uploader's: the same points from another file are the same cloud, not the same upload.
+KINDS = ("clouds", "grid", "eigen", "segmentation", "uploads")
 FORMAT = "volseg-artifact/1"
 _KEY_RE = re.compile(r"^[0-9a-f]{64}$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_]{1,64}$")

@@ -220,15 +220,18 @@ class LiveWorker(_Proc):
 # --------------------------------------------------------------------------- helpers
 
 
-def ply_bytes(points: np.ndarray, binary: bool = True) -> bytes:
-    """A plain ``x y z`` (double) PLY of the points."""
+def ply_bytes(points: np.ndarray, binary: bool = True, **properties: np.ndarray) -> bytes:
+    """An ``x y z`` (double) PLY of the points, with any per-point ``properties`` after them."""
     import plyfile
 
-    plain = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+    table = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+                     + [(name, np.asarray(v).dtype.newbyteorder("<")) for name, v in properties.items()])
     for i, c in enumerate("xyz"):
-        plain[c] = points[:, i]
+        table[c] = points[:, i]
+    for name, values in properties.items():
+        table[name] = values
     out = io.BytesIO()
-    plyfile.PlyData([plyfile.PlyElement.describe(plain, "vertex")], text=not binary).write(out)
+    plyfile.PlyData([plyfile.PlyElement.describe(table, "vertex")], text=not binary).write(out)
     return out.getvalue()
 
 

@@ -44,6 +44,48 @@ def test_same_cloud_in_another_format_has_the_same_id(client, dumbbell, dumbbell
     # raw body with a filename instead of a format hint
     r = client.post("/v1/clouds?filename=cloud.xyz", content=text, headers={"Content-Type": "application/octet-stream"})
     assert r.status_code == 201 and r.json()["id"] == dumbbell_cloud["id"]
+    # the cloud is described as it was last uploaded (the same points, another file), then as the PLY again
+    assert (r.json()["filename"], r.json()["format"]) == ("cloud.xyz", "xyz")
+    assert client.get(f"/v1/clouds/{dumbbell_cloud['id']}").json() == r.json()
+    data, _ = dumbbell
+    r = client.post("/v1/clouds", files={"file": ("dumbbell.ply", data, "application/octet-stream")})
+    assert r.status_code == 201 and (r.json()["filename"], r.json()["format"]) == ("dumbbell.ply", "ply")
+    assert {**r.json(), "created_at": None} == {**dumbbell_cloud, "created_at": None}
+
+
+def test_a_job_keeps_the_properties_and_name_of_the_upload_it_was_submitted_on(client):
+    """The same points uploaded as XYZ, then as a PLY with an intensity: one cloud (one set of stages),
+    but a job on the XYZ upload gives a labels.ply without intensities, named after it, and one on the
+    PLY upload the intensities and the PLY's name — the upload current when the job was submitted."""
+    from volseg.shapes import dumbbell
+
+    pts = dumbbell(1200, seed=75)
+    intensity = np.random.default_rng(75).random(len(pts)).astype(np.float32)
+    xyz = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in pts.tolist()).encode()
+
+    jobs = {}
+    for name, data in (("scan.xyz", xyz), ("scan-intensity.ply", live.ply_bytes(pts, intensity=intensity))):
+        r = client.post("/v1/clouds", files={"file": (name, data)})
+        assert r.status_code == 201, r.text
+        cloud = r.json()
+        assert cloud["id"] == cloud_id(pts) and cloud["filename"] == name
+        assert cloud["properties"] == ([] if name.endswith(".xyz") else ["x", "y", "z", "intensity"])
+        assert client.get(f"/v1/clouds/{cloud['id']}").json() == cloud
+        r = client.post("/v1/jobs", json={"cloud_id": cloud["id"], "spec": live.SMALL_SPEC})
+        assert r.status_code == 202, r.text
+        jobs[name] = r.json()["id"]
+    for name, jid in jobs.items():
+        job, _ = live.wait_job(client, jid)
+        assert job["status"] == "succeeded", job
+        r = client.get(f"/v1/jobs/{jid}/labels.ply")
+        stem = name.rsplit(".", 1)[0]
+        assert r.headers["content-disposition"] == f'attachment; filename="{stem}-2-regions.ply"'
+        vertex = plyfile.PlyData.read(io.BytesIO(r.content))["vertex"].data
+        assert len(vertex) == len(pts)
+        if name.endswith(".xyz"):
+            assert "intensity" not in vertex.dtype.names
+        else:
+            np.testing.assert_array_equal(vertex["intensity"], intensity)
 
 
 def test_first_job_segments_the_dumbbell(client, dumbbell, first_job):
@@ -234,13 +276,13 @@ def test_raw_uploads_are_read_by_their_content_type_or_their_content(client):
         ("text/plain", f"{ptx_head}\n{rows}\n".encode(), "ptx"),  # by its two count lines
     ]
     # one cloud, so one id - but an OBJ's and an STL's 200 triangles make them one mesh, another cloud; the
-    # view describes the cloud as first uploaded (PLY, then OBJ), so the reader shows in the id: a wrong one
-    # would refuse the body or read other points or faces
+    # view describes the upload (its format) and the id the points read: a wrong reader would refuse the
+    # body or read other points or faces
     mesh_id = cloud_id(pts, mesh.faces)
     for media, body, fmt in bodies:
         r = client.post("/v1/clouds", content=body, headers={"Content-Type": media})
         assert r.status_code == 201, (media, r.text)
-        expected = (mesh_id, "obj") if fmt in ("obj", "stl") else (cloud_id(pts), "ply")
+        expected = (mesh_id if fmt in ("obj", "stl") else cloud_id(pts), fmt)
         assert (r.json()["id"], r.json()["format"]) == expected, media
     r = client.post("/v1/clouds", content=b"v 0 0 0\nv 1 0 0\nv zero 1 0\n", headers={"Content-Type": "model/obj"})
     assert r.status_code == 400 and r.json()["where"] == "line 3"

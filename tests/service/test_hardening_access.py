@@ -9,6 +9,7 @@ read-only except the store and a tmpfs ``/tmp`` (what ``docker-compose.yml`` ask
 from __future__ import annotations
 
 import concurrent.futures
+import io
 import os
 import re
 import secrets
@@ -19,6 +20,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import psutil
 import pytest
 import yaml
@@ -305,7 +307,7 @@ def test_no_path_from_a_request_reaches_the_filesystem(client, service, tmp_path
         assert r.status_code in (415, 422), (fmt, r.text)
     assert not list(Path("/tmp").glob("volseg-evil*")) and not Path("/evil.ply").exists()
     layout = re.compile(
-        r"^(tmp|corrupt)(/.*)?$|^(clouds|grid|eigen|segmentation)(/[0-9a-f]{2}(/[0-9a-f]{64}"
+        r"^(tmp|corrupt)(/.*)?$|^(clouds|grid|eigen|segmentation|uploads)(/[0-9a-f]{2}(/[0-9a-f]{64}"
         r"(/([A-Za-z0-9_]{1,64}\.npy|meta\.json|manifest\.json))?)?)?$"
     )
     for p in service.store.rglob("*"):
@@ -417,3 +419,40 @@ def test_the_service_runs_as_non_root_on_a_read_only_root(tmp_path):
             os.killpg(proc.pid, 9)
         except ProcessLookupError:
             pass
+
+
+def test_what_a_client_uploaded_besides_the_points_stays_its_own(keyed):
+    """The same points are one cloud and share its stages, but the file's name, format and per-point
+    properties are the uploader's: bob, uploading alice's points as XYZ, sees neither her file's name
+    nor her `secret` column — not in the cloud's view, the list, his labels.ply or its file name."""
+    import plyfile
+
+    from volseg.shapes import dumbbell
+
+    svc, alice, bob = keyed
+    pts = dumbbell(1300, seed=74)
+    secret = np.random.default_rng(74).integers(0, 1_000_000, len(pts)).astype(np.int32)
+    xyz = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in pts.tolist()).encode()
+    with _as(svc, alice) as a, _as(svc, bob, header="x-api-key") as b:
+        cid = _upload(a, "alice-private.ply", live.ply_bytes(pts, secret=secret))
+        r = b.post("/v1/clouds", files={"file": ("copy.xyz", xyz)})
+        assert r.status_code == 201 and r.json()["id"] == cid
+        seen = {"bob": r.json(), "alice": a.get(f"/v1/clouds/{cid}").json()}
+        assert (seen["bob"]["filename"], seen["bob"]["format"], seen["bob"]["properties"]) == ("copy.xyz", "xyz", [])
+        assert (seen["alice"]["filename"], seen["alice"]["format"]) == ("alice-private.ply", "ply")
+        assert seen["alice"]["properties"] == ["x", "y", "z", "secret"]
+        assert b.get(f"/v1/clouds/{cid}").json() == seen["bob"]
+        listed = {x["id"]: x for x in b.get("/v1/clouds?limit=100").json()["clouds"]}
+        assert listed[cid] == seen["bob"]
+        assert "alice-private" not in b.get("/v1/clouds?limit=100").text
+
+        job_b, job_a = _submit(b, cid), _submit(a, cid)
+        for c, jid in ((b, job_b), (a, job_a)):
+            assert live.wait_job(c, jid)[0]["status"] == "succeeded"
+        r = b.get(f"/v1/jobs/{job_b}/labels.ply")
+        assert r.headers["content-disposition"] == 'attachment; filename="copy-2-regions.ply"'
+        vertex = plyfile.PlyData.read(io.BytesIO(r.content))["vertex"].data
+        assert "secret" not in vertex.dtype.names and len(vertex) == len(pts)
+        r = a.get(f"/v1/jobs/{job_a}/labels.ply")
+        assert r.headers["content-disposition"] == 'attachment; filename="alice-private-2-regions.ply"'
+        np.testing.assert_array_equal(plyfile.PlyData.read(io.BytesIO(r.content))["vertex"].data["secret"], secret)

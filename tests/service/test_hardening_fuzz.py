@@ -60,16 +60,24 @@ def _report(name: str, **numbers) -> None:
 
 
 @pytest.fixture(scope="module")
-def ingest(tmp_path_factory):
-    """``service.api.ingest_cloud`` on a store of its own (no Redis needed without API keys)."""
+def ingest(tmp_path_factory, service):
+    """``service.api.ingest_cloud`` on a store of its own, its uploads recorded in the session
+    server's Redis (external, or its embedded one) under a prefix of its own."""
+    import secrets
+
     from service.api import ingest_cloud
+    from service.jobs import JobStore, redis_client
     from service.settings import Settings
     from service.store import ArtifactStore
+    from worker.celery_app import broker_url
 
+    prefix = f"volseg-fuzz-{secrets.token_hex(4)}"
+    redis = redis_client(broker_url(Settings(redis_url=service.env.get("VOLSEG_REDIS_URL"),
+                                             embedded_dir=service.env["VOLSEG_EMBEDDED_DIR"])))
     svc = types.SimpleNamespace(
         settings=Settings(max_points=50_000, store=tmp_path_factory.mktemp("fuzz-store")),
         store=None,
-        jobs=None,
+        jobs=JobStore(redis, prefix),
     )
     svc.store = ArtifactStore(svc.settings.store_path, fsync=False)
     stats = {"cases": 0, "accepted": 0, "refused": {}}
@@ -92,7 +100,9 @@ def ingest(tmp_path_factory):
         assert time.perf_counter() - t0 < 10, "a reader took more than 10 s"
 
     run.stats = stats
-    return run
+    yield run
+    for key in redis.scan_iter(match=prefix + ":*"):
+        redis.delete(key)
 
 
 FLOATS = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False, width=32)

@@ -48,9 +48,9 @@ def _artifact(store, kind, n=1000):
     return key
 
 
-def _job(jobs, cloud, keys, status="queued", tasks=None):
+def _job(jobs, cloud, keys, status="queued", tasks=None, upload=""):
     jid = new_job_id()
-    jobs.create(jid, cloud, "{}", keys)
+    jobs.create(jid, cloud, "{}", keys, upload=upload)
     jobs.set_tasks(jid, tasks or ["t-" + secrets.token_hex(8) for _ in range(3)])
     if status == "running":
         jobs.start(jid)
@@ -68,9 +68,15 @@ def test_referenced_artifacts_are_never_deleted_and_unreferenced_ones_expire(env
     done_keys = {k: _artifact(store, k) for k in ("grid", "eigen", "segmentation")}
     orphan = {k: _artifact(store, k, 5000) for k in ("clouds", "grid", "eigen")}
     used = _artifact(store, "clouds")
+    # uploads: one a live job was submitted on, the current ones of two stored clouds, and one that
+    # is neither (its client uploaded the cloud from another file since)
+    uploads = {name: _artifact(store, "uploads") for name in ("job", "current", "of_orphan", "replaced")}
+    jobs.set_cloud_upload(used, "", uploads["replaced"], time.time())
+    jobs.set_cloud_upload(used, "", uploads["current"], time.time())
+    jobs.set_cloud_upload(orphan["clouds"], "alice", uploads["of_orphan"], time.time())
     tid = "task-" + secrets.token_hex(8)  # the live job's density message waits in its queue (no worker here)
     make_celery(s).send_task("volseg.density", args=("x",), queue="density", task_id=tid)
-    live_job = _job(jobs, live_cloud, live_keys, "running", tasks=[tid, "b", "c"])
+    live_job = _job(jobs, live_cloud, live_keys, "running", tasks=[tid, "b", "c"], upload=uploads["job"])
     done_job = _job(jobs, done_cloud, done_keys, "succeeded")
     jobs.heartbeat(live_job)
     jobs.add_cloud_owner(orphan["clouds"], "alice")
@@ -82,20 +88,26 @@ def test_referenced_artifacts_are_never_deleted_and_unreferenced_ones_expire(env
 
     # tomorrow: nothing has expired yet (retention 7 days), only the stray temporary directory
     rep = collect(store, jobs, r, s, now=time.time() + DAY)
-    assert sum(rep.deleted.values()) == 0 and rep.kept_recent == 4 and rep.kept_referenced == 8, rep
+    assert sum(rep.deleted.values()) == 0 and rep.kept_recent == 5 and rep.kept_referenced == 11, rep
     assert rep.jobs == 2 and rep.jobs_live == 1 and rep.jobs_lost == []
     assert rep.tmp_removed == 1 and not stray.exists()
 
     # in 8 days, the cloud last used by a job a week from now is still recent; the orphans go
     jobs.r.zadd(f"{s.key_prefix}:artifact-used", {f"clouds:{used}": time.time() + 5 * DAY})
     dry = collect(store, jobs, r, s, now=time.time() + 8 * DAY, dry_run=True)
-    assert dry.dry_run and sorted(dry.deleted_keys) == sorted(f"{k}/{v}" for k, v in orphan.items())
+    expired = [f"{k}/{v}" for k, v in orphan.items()] + [f"uploads/{uploads['replaced']}"]
+    assert dry.dry_run and sorted(dry.deleted_keys) == sorted(expired)
     assert all(store.exists(k, v) for k, v in orphan.items()), "a dry run deletes nothing"
     rep = collect(store, jobs, r, s, now=time.time() + 8 * DAY)
-    assert rep.deleted == {"clouds": 1, "grid": 1, "eigen": 1, "segmentation": 0}, rep.deleted
+    assert rep.deleted == {"clouds": 1, "grid": 1, "eigen": 1, "segmentation": 0, "uploads": 1}, rep.deleted
     assert rep.bytes_freed >= 3 * 5000 * 8 and "freed" in rep.summary()
     assert not any(store.exists(k, v) for k, v in orphan.items())
     assert not r.exists(f"{s.key_prefix}:cloud-owners:{orphan['clouds']}")
+    assert not r.exists(f"{s.key_prefix}:cloud-uploads:{orphan['clouds']}")
+    assert all(store.exists("uploads", uploads[n]) for n in ("job", "current", "of_orphan"))
+    # the deleted cloud's upload is nobody's now: the next collection takes it
+    again = collect(store, jobs, r, s, now=time.time() + 8 * DAY)
+    assert again.deleted_keys == [f"uploads/{uploads['of_orphan']}"]
     for k, v in {**live_keys, **done_keys, "clouds": live_cloud}.items():
         assert store.exists(k, v), f"a referenced {k} artifact was deleted"
     assert store.exists("clouds", done_cloud) and store.exists("clouds", used)
