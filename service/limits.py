@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from volseg.costs import eigensolve_memory_mb
 from volseg.params import DensityParams, EigenParams, GridParams, Spec
 
 log = logging.getLogger(__name__)
@@ -222,7 +223,7 @@ def _omega_nodes(unique, tree, radii, k, b, cutoff, h, rng, grid_nodes) -> int:
 def costs(grid: GridEstimate, eigen: EigenParams, settings) -> Estimate:
     """Memory and time of the eigensolve from the nodes in Ω (linear models of the settings)."""
     n = grid.omega_nodes
-    memory = settings.estimate_base_mb + settings.estimate_mb_per_node * n * (1.0 + eigen.k / 200.0)
+    memory = eigensolve_memory_mb(n, eigen.k, settings.estimate_base_mb, settings.estimate_mb_per_node)
     # the density stage: φ and its accumulator on the whole box, and the chunks of Gaussian boxes
     # (``volseg.density`` evaluates at most 16 M node values at a time)
     entries = min(16e6, float(grid.distinct_points) * float(grid.gaussian_box) ** 3)

@@ -16,6 +16,8 @@ from typing import Annotated
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from volseg.costs import MEMORY_BASE_MB, MEMORY_MB_PER_NODE
+
 MiB = 1024 * 1024
 
 #: The three stages, in order, with the Celery queue each runs on.
@@ -114,10 +116,10 @@ class Settings(BaseSettings):
         "refused up front (422) rather than left to the kernel's OOM killer.",
     )
     estimate_base_mb: float = Field(
-        250.0, ge=0, description="Memory model: peak MB of an eigensolve = this + `estimate_mb_per_node` × nodes in Ω."
+        MEMORY_BASE_MB, ge=0, description="Memory model: peak MB of an eigensolve = this + `estimate_mb_per_node` × nodes in Ω."
     )
     estimate_mb_per_node: float = Field(
-        0.04,
+        MEMORY_MB_PER_NODE,
         gt=0,
         description="Memory model: MB per node in Ω (matrices, factor, eigenvectors; measured with "
         "`benchmarks/bench_load.py --calibrate`, see docs/hardening.md).",

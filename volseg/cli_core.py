@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from .errors import VolsegError
+from .errors import LimitExceeded, VolsegError
 from .params import DensityParams, EigenParams, GridParams, SegmentationParams
 
 log = logging.getLogger(__name__)
@@ -108,6 +108,9 @@ def _add_eigen_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--surface-neighbors", type=int, default=e.surface_neighbors,
                    help="neighbours per point of the surface baseline's Laplacian")
     add_conductivity_options(g)
+    g.add_argument("--max-memory", type=float, default=None, metavar="MB",
+                   help="refuse an eigensolve estimated to need more (volseg.costs; default: the memory free "
+                        "when the eigensolve would start), rather than let the system's OOM killer end it")
 
 
 def add_conductivity_options(g) -> None:
@@ -374,8 +377,36 @@ def _run_eigen_stages(a, reporter, check_cloud=None):
     if check_cloud is not None:
         check_cloud(cloud)
     dens = compute_density(cloud.points, *_density_params(a), progress=reporter.stage("density"))
-    eig = compute_eigen(dens, _eigen_params(a), progress=reporter.stage("eigensolve"))
+    eigen = _eigen_params(a)
+    _check_eigensolve_memory(dens, eigen, a.max_memory)
+    eig = compute_eigen(dens, eigen, progress=reporter.stage("eigensolve"))
     return cloud, dens, eig, t_read
+
+
+def _check_eigensolve_memory(dens, eigen: EigenParams, max_memory_mb: float | None) -> None:
+    """Refuse an eigensolve on Ω that would not fit (the service's up-front check, for the command line)."""
+    if eigen.method != "volumetric":  # the surface baseline's matrices are of the points, not of Ω
+        return
+    import psutil
+
+    from .costs import eigensolve_memory_mb
+
+    nodes = int(dens.stats.get("nodes_in_omega") or int((dens.phi >= 1.0).sum()))
+    need = eigensolve_memory_mb(nodes, eigen.k)
+    limit = max_memory_mb if max_memory_mb is not None else psutil.virtual_memory().available / 2**20
+    if need > limit:
+        where = "the --max-memory of" if max_memory_mb is not None else "the memory free on this machine,"
+        raise LimitExceeded(
+            f"the eigensolve of {nodes:,} grid nodes in Ω would need about {need:,.0f} MB, more than {where} "
+            f"{limit:,.0f} MB — use a coarser grid (a larger --spacing-factor, or --spacing / --resolution)",
+            where="grid")
+
+
+def _one_line(exc: ValidationError) -> str:
+    """Pydantic's errors as one line, each named by its command-line option (``spacing_factor`` →
+    ``--spacing-factor``)."""
+    return "; ".join(f"--{str(e['loc'][-1]).replace('_', '-')}: {e['msg']}" if e["loc"] else e["msg"]
+                     for e in exc.errors())
 
 
 def _eigen_summary(dens, eig, t_read) -> str:
@@ -403,6 +434,9 @@ def cmd_eigen(a) -> int:
             raise VolsegError(f"cannot write {a.output}: {exc}", code="bad_output") from None
     except VolsegError as exc:
         print(f"volseg eigen: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
+        return 2
+    except ValidationError as exc:
+        print(f"volseg eigen: error: invalid parameters: {_one_line(exc)}", file=sys.stderr)
         return 2
     if (line := _surface_samples_line(cloud)) is not None:
         print(line)
@@ -475,7 +509,7 @@ def cmd_segment(a) -> int:
         print(f"volseg segment: error: {exc.message}" + (f" ({exc.where})" if exc.where else ""), file=sys.stderr)
         return 2
     except ValidationError as exc:
-        print(f"volseg segment: error: invalid parameters: {exc}", file=sys.stderr)
+        print(f"volseg segment: error: invalid parameters: {_one_line(exc)}", file=sys.stderr)
         return 2
     sizes = ", ".join(f"{r['points']}" for r in seg.regions)
     es = eig.stats

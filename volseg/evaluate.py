@@ -1003,6 +1003,11 @@ def default_cache_dir() -> Path:
 
 
 def _default_psb_dir() -> Path:
+    """``$VOLSEG_SHARED_DATA/psb`` (the tests' setting for the shared data), else ``../shared/data/psb``
+    beside the repository."""
+    shared = os.environ.get("VOLSEG_SHARED_DATA")
+    if shared:
+        return Path(shared) / "psb"
     here = Path(__file__).resolve().parents[1]
     return here.parent / "shared" / "data" / "psb"
 
@@ -1111,7 +1116,8 @@ def cmd_evaluate(a) -> int:
     table = result_table(result, "auto" if "auto" in config.protocols else config.protocols[0])
     print(table)
     failed = sorted({m for e in result["summary"].values() for m in e["failed"]})
-    print(f"\n{len(result['models'])} models, {result['seconds']:.0f} s" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    n = len(result["models"])
+    print(f"\n{n} model{'' if n == 1 else 's'}, {result['seconds']:.0f} s" + (f"; failed: {', '.join(failed)}" if failed else ""))
     if a.output:
         out = Path(a.output)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -1136,7 +1142,8 @@ def register(sub) -> None:
         "split them into connected parts and score them against every human segmentation (Cut Discrepancy, "
         "Hamming distance, Rand Index, consistency errors).  Prints a table like Table 3 of Li et al. 2019.",
     )
-    p.add_argument("--psb", default=None, help="PSB folder with models.csv, off/ and seg/ (default ../shared/data/psb)")
+    p.add_argument("--psb", default=None, help="PSB folder with models.csv, off/ and seg/ (default "
+                   "$VOLSEG_SHARED_DATA/psb, else ../shared/data/psb beside the repository)")
     p.add_argument("--models", default=None, help="comma-separated model ids (default all)")
     p.add_argument("--method", choices=["volumetric", "surface"], default="volumetric",
                    help="volumetric eigenfunctions (the paper) or the surface baseline")

@@ -231,9 +231,10 @@ def _vertex_table(points: np.ndarray, labels: np.ndarray, properties: np.ndarray
         kept = [("x", np.dtype("f8")), ("y", np.dtype("f8")), ("z", np.dtype("f8"))]
         source = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     else:
-        names = [name for name in properties.dtype.names if name not in _REPLACED_PROPERTIES]
-        kept = [(name, _ply_dtype(properties.dtype[name])) for name in names]
-        source = {name: properties[name] for name in names}
+        # the input's own label and colour are kept under other names: ours are what a viewer shows
+        renamed = _renamed_inputs(properties.dtype.names)
+        kept = [(renamed.get(name, name), _ply_dtype(properties.dtype[name])) for name in properties.dtype.names]
+        source = {renamed.get(name, name): properties[name] for name in properties.dtype.names}
         for axis, column in zip("xyz", points.T):  # properties without coordinates get ours
             if axis not in source:
                 kept.append((axis, np.dtype("f8")))
@@ -243,6 +244,21 @@ def _vertex_table(points: np.ndarray, labels: np.ndarray, properties: np.ndarray
         table[name] = source[name]
     _set_label_columns(table, labels)
     return table
+
+
+def _renamed_inputs(names) -> dict[str, str]:
+    """New names for the input's properties that the labels' columns take (``red`` → ``input_red``,
+    ``label`` → ``input_label``; another ``input_`` in front while the name is taken)."""
+    taken = set(names) | set(_REPLACED_PROPERTIES)
+    renamed = {}
+    for name in names:
+        if name in _REPLACED_PROPERTIES:
+            new = f"input_{name}"
+            while new in taken:
+                new = f"input_{new}"
+            renamed[name] = new
+            taken.add(new)
+    return renamed
 
 
 #: The columns every labelled row ends with (a vertex's, a face's), filled by :func:`_set_label_columns`.

@@ -79,3 +79,49 @@ def test_cli_commands_in_the_compose_file_exist():
     for name in ("api", "worker"):
         args = parser.parse_args(compose["services"][name]["command"][1:])
         assert callable(args.func)
+
+
+def test_every_package_the_code_imports_is_installed_by_a_plain_install():
+    """What ``pip install .`` (the README's quickstart, the Dockerfile) installs must cover every
+    third-party module that volseg, service or worker import, lazily too: the surface baseline's
+    ``robust_laplacian`` was once in the ``test`` extra only, so ``--method surface`` failed with
+    ModuleNotFoundError on every install but the developers'."""
+    import ast
+    import importlib.metadata as md
+    import sys
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    project = tomllib.loads((live.REPO / "pyproject.toml").read_text())["project"]
+    core = {Requirement(r).name.lower().replace("_", "-") for r in project["dependencies"]}
+    provided = md.packages_distributions()  # top-level module -> distributions
+    needed: dict[str, set[str]] = {}
+    for package in ("volseg", "service", "worker"):
+        for path in (live.REPO / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                         else [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module
+                         else [])
+                for name in names:
+                    top = name.split(".")[0]
+                    if top in sys.stdlib_module_names or top in ("volseg", "service", "worker"):
+                        continue
+                    needed.setdefault(top, set()).add(str(path.relative_to(live.REPO)))
+    # the modules of the core requirements and of what they require in turn (celery brings kombu)
+    closure, todo = set(), list(core)
+    while todo:
+        dist = todo.pop()
+        if dist in closure:
+            continue
+        closure.add(dist)
+        try:
+            requires = md.requires(dist) or []
+        except md.PackageNotFoundError:
+            continue
+        for req in map(Requirement, requires):
+            if req.marker is None or req.marker.evaluate({"extra": ""}):
+                todo.append(req.name.lower().replace("_", "-"))
+    missing = {top: sorted(where) for top, where in needed.items()
+               if not {d.lower().replace("_", "-") for d in provided.get(top, [])} & closure}
+    assert not missing, f"imported but not installed by `pip install .`: {missing}"

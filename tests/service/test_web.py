@@ -289,6 +289,19 @@ def test_page_loads_with_no_console_error_and_no_foreign_request(browser, servic
         )
         assert unlabelled == []
         assert "arrow keys" in p.page.get_attribute("#view", "aria-label")
+        # every number the form starts with, and the tests' own, is one the browser calls valid (a
+        # step of 0.05 from the minimum 0.11 once made the default spacing 0.85 :invalid)
+        invalid = p.page.evaluate(
+            """values => [...document.querySelectorAll('input[type=number]')].flatMap(e => {
+                 const out = e.validity.valid ? [] : [e.id + '=' + e.value];
+                 if (values[e.id] !== undefined) {
+                   e.value = values[e.id];
+                   if (!e.validity.valid) out.push(e.id + '=' + e.value);
+                 }
+                 return out; })""",
+            {k.lstrip("#"): v for k, v in FORM.items()},
+        )
+        assert invalid == []
     finally:
         p.close()
 

@@ -292,3 +292,35 @@ def test_segment_adds_points_on_a_cad_meshs_faces_and_says_so(tmp_path):
     rims = plyfile.PlyData.read(str(plain))
     assert "points added" not in r.stdout and len(rims["vertex"].data) == 66
     assert [e.name for e in rims.elements] == ["vertex"]
+
+
+def test_an_eigensolve_that_would_not_fit_is_refused_before_it_starts(tmp_path):
+    """An in-range spacing can ask for more memory than the machine has (--spacing-factor 0.11 on the
+    sample: 3.9 M nodes in Ω, about 165 GB, once killed by the OOM killer at 22 GB): the command
+    estimates the eigensolve from Ω's exact node count (volseg.costs, the service's model) and exits
+    2 with one line saying so, before it allocates anything, writing nothing."""
+    from volseg.costs import eigensolve_memory_mb
+    from volseg.pipeline import compute_density
+    from volseg.params import DensityParams, EigenParams, GridParams
+
+    nodes = int((compute_density(read_cloud(str(SAMPLE)).points, DensityParams(), GridParams()).phi >= 1.0).sum())
+    need = eigensolve_memory_mb(nodes, EigenParams().k)
+    below, above = int(need) - 2, int(need) + 2
+    out = tmp_path / "x.ply"
+    for command in (("segment", str(SAMPLE), "-o", str(out)), ("eigen", str(SAMPLE), "-o", str(tmp_path / "eig"))):
+        r = _volseg(*command, "--max-memory", str(below))
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert (f"the eigensolve of {nodes:,} grid nodes in Ω would need about {need:,.0f} MB, more than the "
+                f"--max-memory of {below:,} MB") in r.stderr
+        assert "--spacing-factor" in r.stderr
+    assert not out.exists() and not any((tmp_path / "eig").glob("*.npy"))
+    r = _volseg("segment", str(SAMPLE), "-o", str(out), "--max-memory", str(above), "--regions", "2")
+    assert r.returncode == 0 and out.exists(), r.stderr
+
+
+def test_invalid_parameters_are_one_line_naming_the_option(tmp_path):
+    for command in ("segment", "eigen"):
+        r = _volseg(command, str(SAMPLE), "-o", str(tmp_path / "x"), "--spacing-factor", "0.05", "--k", "1")
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.startswith(f"volseg {command}: error: invalid parameters: --")
+        assert "--spacing-factor: Input should be greater than 0.1" in r.stderr and "pydantic.dev" not in r.stderr

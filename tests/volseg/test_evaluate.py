@@ -1033,3 +1033,24 @@ def test_surface_samples_make_a_bearing_one_solid_and_score_its_vertices(tmp_pat
     doc = json.loads(out.read_text())
     assert doc["config"]["surface_samples"] is True
     assert doc["models"][0]["auto"]["metrics"]["RI_error"] == pytest.approx(s["RI_error"])
+
+
+def test_evaluate_finds_the_benchmark_where_volseg_shared_data_says(tmp_path):
+    """VOLSEG_SHARED_DATA, the README's setting for the shared data, is where `volseg evaluate` looks
+    too (it once looked only beside the repository)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "VOLSEG_SHARED_DATA": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "volseg.cli", "evaluate"], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and f"no models.csv in {tmp_path / 'psb'} (give --psb)" in r.stderr, r.stderr
+    psb = shared_path("psb")  # the real one, through the variable: one model runs
+    env["VOLSEG_SHARED_DATA"] = str(psb.parent)
+    r = subprocess.run([sys.executable, "-m", "volseg.cli", "evaluate", "--models", "156", "--no-cache",
+                        "--protocol", "auto", "-o", str(tmp_path / "one.json")], env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "1 model, " in r.stdout and "1 models" not in r.stdout
+    assert [m["model_id"] for m in json.load(open(tmp_path / "one.json"))["models"]] == ["156"]

@@ -100,22 +100,32 @@ def test_labelled_ply_keeps_every_property_and_adds_label_and_colours(binary):
     np.testing.assert_array_equal(colours, LABEL_PALETTE[labels % 17])
 
 
-def test_labelled_ply_replaces_existing_label_and_colour_properties(tmp_path):
+def test_labelled_ply_keeps_the_inputs_label_and_colours_under_other_names(tmp_path):
+    """A coloured scan (or one labelled before) keeps its colours and labels as ``input_red`` … and
+    ``input_label``; ``red green blue`` and ``label`` are the segmentation's, for viewers."""
     table = np.empty(10, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"), ("green", "u1"),
-                                ("blue", "u1"), ("alpha", "u1"), ("label", "u2")])
+                                ("blue", "u1"), ("alpha", "u1"), ("label", "u2"), ("input_label", "f4")])
     for name in "xyz":
         table[name] = RNG.normal(size=10)
-    table["red"] = table["green"] = table["blue"] = 9
+    colours = RNG.integers(0, 256, (10, 3))
+    table["red"], table["green"], table["blue"] = colours.T
     table["alpha"] = 200
     table["label"] = 999
+    table["input_label"] = 0.5  # taken: the input's label becomes input_input_label
     labels = np.arange(10)
     path = tmp_path / "relabelled.ply"
     write_labelled_ply(path, _points_of(table), labels, table)
 
     vertex = plyfile.PlyData.read(str(path))["vertex"].data
-    assert vertex.dtype.names == ("x", "y", "z", "alpha", "label", "red", "green", "blue")
+    assert vertex.dtype.names == ("x", "y", "z", "input_red", "input_green", "input_blue", "alpha",
+                                  "input_input_label", "input_label", "label", "red", "green", "blue")
     np.testing.assert_array_equal(vertex["label"], labels)
-    np.testing.assert_array_equal(vertex["red"], LABEL_PALETTE[labels, 0])
+    np.testing.assert_array_equal(np.stack([vertex["red"], vertex["green"], vertex["blue"]], 1), LABEL_PALETTE[labels])
+    np.testing.assert_array_equal(np.stack([vertex["input_red"], vertex["input_green"], vertex["input_blue"]], 1),
+                                  colours)
+    assert vertex.dtype["input_red"] == np.dtype("u1") and vertex.dtype["input_input_label"] == np.dtype("<u2")
+    np.testing.assert_array_equal(vertex["input_input_label"], 999)
+    np.testing.assert_array_equal(vertex["input_label"], np.float32(0.5))
     np.testing.assert_array_equal(vertex["alpha"], 200)
 
 
