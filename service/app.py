@@ -17,6 +17,7 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
+from fastapi_offline import FastAPIOffline
 
 import volseg
 
@@ -161,7 +162,8 @@ def create_app(settings: Settings | None = None, *, broker_label: str | None = N
         except Exception:  # pragma: no cover
             pass
 
-    app = FastAPI(
+    # Swagger UI from the package's own copy (fastapi-offline), not a CDN: the docs work offline too
+    app = FastAPIOffline(
         title="volseg",
         version=volseg.__version__,
         description=DESCRIPTION,
@@ -169,6 +171,7 @@ def create_app(settings: Settings | None = None, *, broker_label: str | None = N
         openapi_url="/openapi.json" if s.public_docs else None,
         docs_url="/docs" if s.public_docs else None,
         redoc_url=None,
+        static_url="/docs-assets",
     )
     app.state.services = services
     app.state.settings = s

@@ -297,6 +297,22 @@ def store_as_before_faces(store_root: Path, cloud_id_with_faces: str) -> str:
     return old_id
 
 
+def store_as_before_uploads(store_root: Path, points: np.ndarray, properties: np.ndarray, filename: str) -> str:
+    """Store a PLY's cloud the way a volseg that kept no uploads stored it: its properties among the
+    cloud's arrays, its file's name, format and property names in the cloud's meta, no upload record.
+    Returns its id (an upgraded service must describe and label such clouds as before)."""
+    from service.store import ArtifactStore
+    from volseg.io import cloud_id
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    meta = {"points": len(pts), "bbox": {"min": pts.min(axis=0).tolist(), "max": pts.max(axis=0).tolist()},
+            "format": "ply", "filename": filename, "properties": list(properties.dtype.names),
+            "created_at": time.time(), "faces": False, "mesh": None}
+    cid = cloud_id(pts)
+    ArtifactStore(store_root).put("clouds", cid, {"points": pts, "properties": properties}, meta)
+    return cid
+
+
 def wait_job(client: httpx.Client, job_id: str, timeout: float = 180.0, poll: float = 0.1) -> tuple[dict, list[dict]]:
     """Poll a job until it is terminal; returns the last view and every view seen."""
     seen = []

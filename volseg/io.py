@@ -785,6 +785,9 @@ def _read_text_columns(data: bytes, max_points: int | None):
     delimiter = _detect_delimiter(lines[0][1])
     if header_line is not None:  # (else lines[0] is the line checked above)
         _check_columns(*lines[0], delimiter)
+        if not all(_is_number(f) for f in _split_fields(lines[0][1], delimiter)[:3]):  # two lines of words
+            raise ParseError(f"neither line {header_line} nor line {lines[0][0]} starts with three numbers: "
+                             "the text is no table of x y z columns", where=f"line {lines[0][0]}")
         names = _split_fields(header_content, delimiter)
         if len(names) == 1:
             names = first_fields
@@ -792,7 +795,8 @@ def _read_text_columns(data: bytes, max_points: int | None):
     if n_columns < 3:
         raise ParseError(f"need at least 3 numeric columns (x y z), found {n_columns}", where=f"line {lines[0][0]}")
     if names is not None and len(names) != n_columns:
-        raise ParseError(f"the header line has {len(names)} names but the data have {n_columns} columns",
+        raise ParseError(f"the header line has {len(names)} name{'' if len(names) == 1 else 's'} but the data "
+                         f"have {n_columns} columns",
                          where=f"line {header_line}")
     _check_count(len(lines), max_points, where="file")
     contents = [_strip_trailing_delimiter(c, delimiter) for _, c in lines]

@@ -419,6 +419,32 @@ def test_a_mesh_stored_before_faces_were_kept_says_so_and_answers_no_faces(clien
     assert [e.name for e in ply.elements] == ["vertex"] and len(ply["vertex"].data) == new["points"]
 
 
+def test_a_cloud_stored_before_uploads_were_kept_keeps_its_name_and_properties(client, service):
+    """A cloud an earlier volseg stored (its properties, file name and format in the cloud itself, no
+    upload recorded) is described and labelled as it was; uploaded again, as this upload."""
+    from volseg.shapes import dumbbell
+
+    pts = dumbbell(1100, seed=76)
+    props = np.empty(len(pts), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("intensity", "<f4")])
+    for i, c in enumerate("xyz"):
+        props[c] = pts[:, i]
+    props["intensity"] = np.random.default_rng(76).random(len(pts))
+    cid = live.store_as_before_uploads(service.store, pts, props, "survey.ply")
+    old = client.get(f"/v1/clouds/{cid}").json()
+    assert (old["filename"], old["format"], old["properties"]) == ("survey.ply", "ply", ["x", "y", "z", "intensity"])
+    r = client.post("/v1/jobs", json={"cloud_id": cid, "spec": live.SMALL_SPEC})
+    assert r.status_code == 202, r.text
+    job, _ = live.wait_job(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    r = client.get(f"/v1/jobs/{job['id']}/labels.ply")
+    assert r.headers["content-disposition"] == 'attachment; filename="survey-2-regions.ply"'
+    np.testing.assert_array_equal(plyfile.PlyData.read(io.BytesIO(r.content))["vertex"].data["intensity"],
+                                  props["intensity"])
+    xyz = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in pts.tolist()).encode()
+    again = client.post("/v1/clouds", files={"file": ("survey.xyz", xyz)}).json()
+    assert again["id"] == cid and (again["filename"], again["format"], again["properties"]) == ("survey.xyz", "xyz", [])
+
+
 def test_eigenvalues(client, first_job):
     jid = first_job["job"]["id"]
     r = client.get(f"/v1/jobs/{jid}/eigenvalues")

@@ -688,3 +688,18 @@ def test_a_failed_job_gets_a_clear_message(browser, service, client, tmp_path):
         assert p.foreign() == []
     finally:
         p.close()
+
+
+def test_the_api_documentation_page_works_offline(browser, service, client):
+    """/docs (Swagger UI, linked from the page) draws every operation from the server's own assets:
+    it loaded Swagger UI from a CDN, so on a machine without internet it was a blank page."""
+    p = Page(browser, service)
+    try:
+        p.page.goto(service.url + "/docs")
+        p.page.wait_for_selector(".opblock-summary", timeout=20_000)
+        shown = set(p.page.eval_on_selector_all(".opblock-summary-path", "els => els.map(e => e.dataset.path)"))
+        paths = set(client.get("/openapi.json").json()["paths"])
+        assert shown == paths and "/v1/clouds" in shown, (shown ^ paths)
+        assert p.foreign() == [] and p.errors == [], (p.foreign(), p.errors)
+    finally:
+        p.close()

@@ -491,6 +491,14 @@ def test_text_columns_errors_name_the_line():
         read_cloud(b"x,y,z\n", "csv")
     with pytest.raises(ParseError, match="header line has 2 names"):
         read_cloud(b"x,y\n1,2,3\n", "csv")
+    with pytest.raises(ParseError, match="header line has 1 name but"):
+        read_cloud(b"x\n1 2 3\n", "xyz")
+    # prose uploaded as a text (a README): said so, not "the header line has 1 names but ... 13 columns"
+    prose = b"# volseg\n\n```bash\npython3 -m venv .venv && .venv/bin/pip install -q -e . && volseg serve\n```\n"
+    with pytest.raises(ParseError, match="neither line 3 nor line 4 starts with three numbers: the text is no "
+                                         "table of x y z columns") as info:
+        read_cloud(prose, None, filename="README.txt")
+    assert info.value.where == "line 4"
 
 
 def test_off_errors():
