@@ -703,3 +703,18 @@ def test_the_api_documentation_page_works_offline(browser, service, client):
         assert p.foreign() == [] and p.errors == [], (p.foreign(), p.errors)
     finally:
         p.close()
+
+
+def test_an_address_naming_no_job_says_so(browser, service):
+    """/?job=<anything>: a malformed id (the API's 422 quotes the id's pattern) and an unknown one (404)
+    each get a sentence in the page, and the page stays usable."""
+    for job, words in (("doesnotexist", "names no job of this server"), ("A" * 24, "no job " + "A" * 24)):
+        p = Page(browser, service).open(f"?job={job}")
+        try:
+            p.page.wait_for_selector("#cloud-error:not([hidden])")
+            text = p.page.inner_text("#cloud-error")
+            assert text.startswith(f"Job {job} could not be opened:") and words in text, text
+            assert "pattern" not in text and p.page.is_enabled("#file")
+            assert [e for e in p.errors if not e.startswith("Failed to load resource")] == []  # (the 404 itself)
+        finally:
+            p.close()

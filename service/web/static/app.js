@@ -384,6 +384,11 @@
   }
 
   async function openJob(id) {
+    if (!/^[A-Za-z0-9_-]{16,64}$/.test(id)) { // the API's job id pattern: its 422 would quote the pattern
+      showError($("cloud-error"), `Job ${id} could not be opened:`,
+        { message: " the page's address names no job of this server (a job id is 16 to 64 letters, digits, - and _)." });
+      return;
+    }
     try {
       const job = await getJSON(`/v1/jobs/${encodeURIComponent(id)}`);
       const cloud = await getJSON(`/v1/clouds/${job.cloud_id}`);
