@@ -19,6 +19,7 @@ from urllib.parse import urlencode
 
 import numpy as np
 import redis
+from numpy.lib.recfunctions import repack_fields
 from celery import Celery, chain
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -236,7 +237,7 @@ def upload_key(cloud_id: str, fmt: str, filename: str | None, properties: np.nda
                    "properties": None if properties is None else properties.dtype.descr}
     digest.update(json.dumps(description, sort_keys=True).encode("utf-8"))
     if properties is not None:
-        digest.update(np.ascontiguousarray(properties).tobytes())
+        digest.update(np.ascontiguousarray(properties).view(np.uint8))  # (the bytes in place, no copy)
     return digest.hexdigest()
 
 
@@ -276,7 +277,8 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
     props, names = None, []
     if cloud.properties is not None and cloud.properties.dtype.names:
         names = [n for n in cloud.properties.dtype.names if not cloud.properties.dtype[n].hasobject]
-        props = np.ascontiguousarray(cloud.properties[names]) if names else None
+        # packed: a view of some fields keeps the others' bytes as padding (an object field's pointers)
+        props = np.ascontiguousarray(repack_fields(cloud.properties[names])) if names else None
     if not svc.store.exists("clouds", cid):
         # the points (and a mesh's triangles) are the cloud, shared by everyone who uploads them;
         # the file's name, format and properties are the upload's, stored apart below

@@ -7,10 +7,10 @@ What expires, and when (settings in docs/service.md, the policy in docs/hardenin
 * **Artifacts** (uploaded clouds, the three stages' outputs, and uploads — what one upload of a
   cloud brought besides its points) are deleted when no job record references them — a queued,
   running *or* retained finished job protects its cloud, all three of its stage keys and its
-  upload; a stored cloud protects every client's latest upload of it — and neither their creation nor their last use by a job
-  (``<prefix>:artifact-used``, written by ``POST /v1/jobs``) is more recent than
-  ``VOLSEG_ARTIFACT_RETENTION`` seconds.  A cache entry still referenced by a live job is
-  never deleted.  Just before deleting, the last use is read again, so a job submitted while
+  upload; a stored cloud protects every client's latest upload of it — and neither their
+  creation nor their last use by a job (``<prefix>:artifact-used``, written by
+  ``POST /v1/jobs``) is more recent than ``VOLSEG_ARTIFACT_RETENTION`` seconds.  A cache entry
+  still referenced by a live job is never deleted.  Just before deleting, the last use is read again, so a job submitted while
   the collection runs keeps what it asked for.
 * **Stray temporary directories** of the store (a writer killed mid-write) older than
   ``VOLSEG_TMP_RETENTION``, and quarantined corrupt artifacts older than the retention.
