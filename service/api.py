@@ -731,8 +731,13 @@ def check_estimate(svc: Services, cloud_id: str, spec: Spec) -> dict:
 
         check_surface_neighbours(g.distinct_points, spec.eigen.surface_neighbors)
     est = limits.costs(g, spec.eigen, svc.settings)
-    problems = limits.violations(est, spec, svc.settings)
     view = est.as_dict()
+    # with its density and eigen stages in the cache the job runs a segmentation only: the limits,
+    # which are the eigensolve's, do not apply (another spec on a cloud computed before, or by
+    # a worker with a larger budget)
+    cached = svc.store.exists("grid", gk) and svc.store.exists("eigen", eigen_key(gk, spec.eigen))
+    view["stages_cached"] = cached
+    problems = [] if cached else limits.violations(est, spec, svc.settings)
     if problems:
         raise Problem(
             422,

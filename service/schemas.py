@@ -160,6 +160,12 @@ class JobEstimate(BaseModel):
     nodes_in_omega: int = Field(ge=0, description="Estimated grid nodes in Ω (the eigenproblem's size).")
     memory_mb: float = Field(ge=0, description="Estimated peak memory of a worker process (MB).")
     eigensolve_seconds: float = Field(ge=0, description="Estimated eigensolve time (s).")
+    stages_cached: bool = Field(
+        False,
+        description="The density and eigen stages are in the cache: the job runs its segmentation only, and "
+        "the limits (which are the eigensolve's) were not applied; memory and time are what computing them "
+        "would cost.",
+    )
 
 
 class Job(BaseModel):

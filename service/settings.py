@@ -16,7 +16,7 @@ from typing import Annotated
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from volseg.costs import MEMORY_BASE_MB, MEMORY_MB_PER_NODE
+from volseg.costs import MEMORY_BASE_MB, MEMORY_MB_PER_NODE, SECONDS_PER_NODE
 
 MiB = 1024 * 1024
 
@@ -125,7 +125,7 @@ class Settings(BaseSettings):
         "`benchmarks/bench_load.py --calibrate`, see docs/hardening.md).",
     )
     estimate_seconds_per_node: float = Field(
-        0.002,
+        SECONDS_PER_NODE,
         gt=0,
         description="Time model: eigensolve seconds per node in Ω (assembly + factor + iterations). A spec whose "
         "estimate exceeds `eigensolve_soft_time_limit` is refused up front (422).",

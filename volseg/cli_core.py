@@ -460,6 +460,7 @@ def _label_format(option: str, path: str | None) -> str | None:
 
 def cmd_segment(a) -> int:
     from .io import read_cloud
+    from .segment.stage import SMALL_ENCLOSURE
     from .output import face_labels, write_labelled_ply, write_labels
     from .pipeline import DensityResult, EigenResult, compute_segmentation
 
@@ -564,6 +565,9 @@ def cmd_segment(a) -> int:
             filled = ", the open shell taken as filled" + (f": scatter {th['scatter']:.2f}" if "scatter" in th else "")
         features += (f" + thickness ({th['measure']}, weight {th['weight']:g}, "
                      f"median {th['median_diameter']:.3g}{filled})")
+        if th.get("enclosed") and th.get("enclosed_fraction", 1.0) < SMALL_ENCLOSURE:
+            features += (f" (Ω encloses only {100 * th['enclosed_fraction']:.2g} % of itself: if most points "
+                         "are in one region, try --thickness-weight 0)")
     elif th.get("enabled") and th.get("reason"):
         features += f" (no thickness: {th['reason']})"
     if (line := _surface_samples_line(cloud)) is not None:

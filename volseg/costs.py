@@ -13,8 +13,13 @@ from __future__ import annotations
 
 #: Peak MB of an eigensolve besides its nodes (the interpreter, the libraries, the grid).
 MEMORY_BASE_MB = 250.0
-#: Peak MB per node in Ω (matrices, factor, eigenvectors), for k ≪ 200 eigenpairs.
-MEMORY_MB_PER_NODE = 0.04
+#: Peak MB per node in Ω (matrices, factor, eigenvectors), for k ≪ 200 eigenpairs: above the
+#: calibration's 0.022 (2026-12-24, fresh processes, 1 k – 57 k nodes), because a worker that has
+#: run other stages holds more (the horse's 87 k nodes: 2.2 GB in a fresh process, 3.3 GB in a
+#: service's worker) and the factor's fill-in grows faster than the nodes.
+MEMORY_MB_PER_NODE = 0.035
+#: Eigensolve seconds per node in Ω (assembly, factor, iterations): twice the calibration's mean.
+SECONDS_PER_NODE = 0.0005
 
 
 def eigensolve_memory_mb(omega_nodes: int, k: int, base_mb: float = MEMORY_BASE_MB,

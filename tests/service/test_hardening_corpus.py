@@ -38,7 +38,7 @@ LIMITS = {
     "VOLSEG_MAX_POINTS": 100_000,
     "VOLSEG_WORKER_MEMORY_MB": 2048,
     "VOLSEG_MAX_OMEGA_NODES": 200_000,
-    "VOLSEG_EIGENSOLVE_SOFT_TIME_LIMIT": 30,
+    "VOLSEG_EIGENSOLVE_SOFT_TIME_LIMIT": 10,
     "VOLSEG_EIGENSOLVE_TIME_LIMIT": 60,
     "VOLSEG_MAX_ACTIVE_JOBS_PER_CLIENT": 0,
 }
@@ -390,7 +390,7 @@ def corpus(cloud_id: str, outlier_id: str, dumbbell: bytes) -> list[Case]:
     job("memory over VOLSEG_WORKER_MEMORY_MB", {"grid": {"spacing_factor": 0.3}}, 422, "limit_exceeded",
         r"about [\d,]+ MB, more than a worker's budget of 2,048 MB")
     job("time over the eigensolve time limit", {"grid": {"spacing_factor": 0.5}}, 422, "limit_exceeded",
-        r"eigensolve would take about [\d,]+ s, more than its time limit of 30 s")
+        r"eigensolve would take about [\d,]+ s, more than its time limit of 10 s")
     job("an outlier at 1e8: grid far too large", SPEC, 422, "limit_exceeded", r"grid would have", cid=outlier_id)
     job("b0 = 2.2e-308 (found by fuzzing: the estimate overflowed, a 500)",
         {**SPEC, "density": {"b0": 2.2250738585072014e-308, "cutoff": 0.0094}}, 422, "limit_exceeded",

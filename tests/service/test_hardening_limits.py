@@ -111,6 +111,40 @@ def test_the_eigensolve_checks_the_exact_size_again(small_limits):
     assert not services.store.exists("eigen", rec.keys["eigen"])
 
 
+def test_a_job_whose_stages_are_cached_is_not_held_to_the_eigensolves_limits(small_limits):
+    """Stages computed before (here in this process, as a worker with a larger budget would) make the
+    same spec with other segmentation settings a segmentation alone: queued and run, its estimate
+    saying so, though the estimate of computing them is over the limits; another eigen spec is not."""
+    from volseg.params import eigen_key, grid_key
+    from volseg.pipeline import compute_density, compute_eigen
+
+    svc = small_limits
+    store = ArtifactStore(svc.store)
+    spec = Spec.model_validate(dict(live.SMALL_SPEC, grid={"spacing_factor": 1.0}))
+    with svc.client() as c:
+        data, _ = live.dumbbell_ply(2000, seed=93)
+        cid = c.post("/v1/clouds", files={"file": ("c.ply", data)}).json()["id"]
+        r = c.post("/v1/jobs", json={"cloud_id": cid, "spec": spec.model_dump(mode="json")})
+        assert r.status_code == 422 and r.json()["estimate"]["stages_cached"] is False, r.text
+        gk = grid_key(cid, spec.density, spec.grid)
+        dens = compute_density(store.get("clouds", cid, ["points"]).arrays["points"], spec.density, spec.grid)
+        assert dens.stats["nodes_in_omega"] > 2000  # over VOLSEG_MAX_OMEGA_NODES
+        store.put("grid", gk, *dens.to_arrays())
+        store.put("eigen", eigen_key(gk, spec.eigen), *compute_eigen(dens, spec.eigen).to_arrays())
+        other = spec.model_dump(mode="json")
+        other["segmentation"]["mu"] = 12.0
+        r = c.post("/v1/jobs", json={"cloud_id": cid, "spec": other})
+        assert r.status_code == 202, r.text
+        est = r.json()["estimate"]
+        assert est["stages_cached"] is True and est["nodes_in_omega"] > 2000
+        job, _ = live.wait_job(c, r.json()["id"])
+        assert job["status"] == "succeeded", job
+        assert job["stages"]["density"]["cached"] is True and job["stages"]["eigensolve"]["cached"] is True
+        other["eigen"]["k"] = 7  # an eigensolve to compute: held to the limits again
+        r = c.post("/v1/jobs", json={"cloud_id": cid, "spec": other})
+        assert r.status_code == 422 and r.json()["code"] == "limit_exceeded", r.text
+
+
 def test_the_estimate_is_cheap_and_cached(small_limits):
     """50 submissions of one cloud and grid: one estimate (cached in Redis under the grid key)."""
     from service.limits import RECIPE

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -324,3 +325,20 @@ def test_invalid_parameters_are_one_line_naming_the_option(tmp_path):
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
         assert r.stderr.startswith(f"volseg {command}: error: invalid parameters: --")
         assert "--spacing-factor: Input should be greater than 0.1" in r.stderr and "pydantic.dev" not in r.stderr
+
+
+def test_a_shell_that_encloses_almost_nothing_is_reported(tmp_path):
+    """The Stanford bunny's scan has holes in its base, so its shell encloses 6 grid nodes of 23,379
+    (pockets, not the body): the summary and the log say so and name --thickness-weight 0, with the
+    share the job's stats carry; the dumbbell's shell encloses its balls and says nothing."""
+    from volseg.segment.stage import SMALL_ENCLOSURE
+
+    bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
+    r = _volseg("segment", str(bunny), "-o", str(tmp_path / "b.ply"), "--regions", "auto")
+    assert r.returncode == 0, r.stderr
+    found = re.search(r"Ω encloses only ([0-9.e-]+) % of itself: if most points are in one region, try "
+                      r"--thickness-weight 0", r.stdout)
+    assert found and 0 < float(found.group(1)) < 100 * SMALL_ENCLOSURE, r.stdout
+    assert "Ω encloses only" in r.stderr and "thickness_weight 0" in r.stderr
+    r = _volseg("segment", str(SAMPLE), "-o", str(tmp_path / "d.ply"), "--regions", "auto")
+    assert r.returncode == 0 and "encloses only" not in r.stdout + r.stderr, r.stdout + r.stderr

@@ -1053,3 +1053,25 @@ def test_the_fidelity_means_and_distances_are_the_regions_own():
     previous = fid.means[0].copy()
     fid.update(np.where(labels == 0, 1, labels))  # region 0 empties: it keeps its mean
     assert np.array_equal(fid.means[0], previous)
+
+
+def test_the_share_of_omega_enclosed_is_reported_against_a_flood_fill_of_its_own():
+    """``stats.thickness.enclosed_fraction``: the grid nodes outside Ω that the grid's border cannot
+    reach (face neighbours), over Ω's nodes — counted here with a labelling of the complement."""
+    from scipy import ndimage
+
+    from volseg.pipeline import compute_density, compute_eigen, compute_segmentation
+    from volseg.params import DensityParams, EigenParams, GridParams
+    from volseg.shapes import dumbbell
+
+    dens = compute_density(dumbbell(2500, seed=5), DensityParams(), GridParams(spacing_factor=1.2))
+    seg = compute_segmentation(dens, compute_eigen(dens, EigenParams(k=6)), SegmentationParams(regions="auto"))
+    mask = dens.phi >= 1.0
+    comp, _ = ndimage.label(~mask)
+    border = set(np.unique(np.concatenate([comp[0].ravel(), comp[-1].ravel(), comp[:, 0].ravel(),
+                                           comp[:, -1].ravel(), comp[:, :, 0].ravel(), comp[:, :, -1].ravel()])))
+    enclosed = sum(int((comp == c).sum()) for c in np.unique(comp) if c and c not in border)
+    assert enclosed > 0
+    th = seg.stats["thickness"]
+    assert th["enclosed"] is True and th["enclosed_fraction"] == pytest.approx(enclosed / mask.sum(), rel=1e-12)
+    assert th["enclosed_fraction"] > stage.SMALL_ENCLOSURE  # two solid balls: not a "small" enclosure

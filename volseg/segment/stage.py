@@ -46,6 +46,12 @@ from .split_bregman import (
 
 log = logging.getLogger(__name__)
 
+#: An enclosed volume below this share of Ω's nodes is reported as small (``enclosed_fraction``): the
+#: thin walls of the benchmark's tables, cups and glasses enclose 0.06–1.2 % of their Ω in pockets
+#: within the wall, a closed surface whose shell leaks (the Cyberware horse: 4 nodes of 142,447) as
+#: little, and a closed solid's shell 5–190 %.
+SMALL_ENCLOSURE = 0.02
+
 __all__ = ["auto_modes", "segment_eigenfunctions", "segment_eigenfunctions_many"]
 
 
@@ -156,6 +162,20 @@ class _StageContext:
         return solid_of_shell(self.mask)
 
     @cached_property
+    def enclosed_fraction(self) -> float:
+        """The grid nodes Ω encloses, as a share of Ω's own (0 when it encloses nothing); below
+        :data:`SMALL_ENCLOSURE` warned of once."""
+        if self.solid is None:
+            return 0.0
+        fraction = float(np.count_nonzero(self.solid & ~self.mask)) / max(int(self.omega_index.size), 1)
+        if fraction < SMALL_ENCLOSURE:
+            log.warning("Ω encloses only %.3g %% of its own nodes: a thin wall, or a closed surface whose shell "
+                        "leaks; the thickness channel then measures little more than the shell, and if a closed "
+                        "shape's parts come out wrong (one region holding most points), try thickness_weight 0",
+                        100 * fraction)
+        return fraction
+
+    @cached_property
     def normals(self) -> np.ndarray | None:
         """:func:`solid_normals` of the solid at the nodes of Ω (C order), for the shape diameter's rays; None
         when Ω encloses no solid."""
@@ -220,7 +240,7 @@ class _StageContext:
         """``enclosed``, and where Ω encloses nothing the ``open_shell`` value used (and with ``'auto'``
         the ``scatter`` it was decided by), for the stats entries."""
         if self.solid is not None:
-            return {"enclosed": True}
+            return {"enclosed": True, "enclosed_fraction": self.enclosed_fraction}
         info = {"enclosed": False, "open_shell_used": self.open_shell(params)}
         if params.open_shell == "auto":
             info["scatter"] = self.scatter
