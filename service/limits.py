@@ -48,6 +48,8 @@ RADII_SAMPLE = 50_000
 #: Importance samples for vol(Ω), and the most neighbour distances evaluated in all.
 OMEGA_SAMPLES = 4000
 MAX_PAIR_WORK = 8_000_000
+#: Grid sizes are counted up to this many nodes; a grid larger still is reported as "more than" it.
+GRID_NODES_CAP = 10**18
 #: Version of the estimate recipe (part of its cache key).
 RECIPE = 1
 
@@ -149,7 +151,7 @@ def estimate_grid(points: np.ndarray, density: DensityParams, grid: GridParams, 
         too_big = not np.all(np.isfinite(shape_f)) or not float(np.prod(shape_f)) <= 1e18
     if too_big:
         shape = tuple(int(min(v, 2**62)) if np.isfinite(v) else 2**62 for v in shape_f)
-        nodes = 10**18
+        nodes = GRID_NODES_CAP
     else:
         shape = tuple(int(v) for v in shape_f)
         nodes = int(np.prod(np.asarray(shape, dtype=np.float64)))
@@ -236,6 +238,9 @@ def violations(est: Estimate, spec: Spec, settings) -> list[str]:
     """Every limit the estimate exceeds, as sentences ([] when it fits)."""
     out = []
     g = est.grid
+    if g.grid_nodes >= GRID_NODES_CAP:  # past counting: the sizes that follow from it mean nothing
+        return [f"the grid would have more than {GRID_NODES_CAP:,} nodes (spacing {g.spacing:.4g}), more than "
+                f"spec.grid.max_nodes = {spec.grid.max_nodes:,}"]
     if g.grid_nodes > spec.grid.max_nodes:
         out.append(
             f"the grid would have {g.grid_nodes:,} nodes ({'x'.join(map(str, g.shape))}, spacing {g.spacing:.4g}), "

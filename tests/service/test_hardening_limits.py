@@ -88,6 +88,21 @@ def test_the_estimate_is_checked_before_queuing_and_shown(small_limits):
         assert {p.name for p in svc.store.glob("grid/*/*")} == before, "a refused job was computed"
 
 
+def test_a_grid_past_counting_is_refused_in_one_sentence(small_limits):
+    """spacing 1e-300: the box's node count overflows any integer; the 422 says "more than 10^18" once,
+    without the Ω, memory and time figures that followed from a capped count (4.6e18 nodes an axis,
+    "about 42,000,000,000,000,248 MB")."""
+    with small_limits.client() as c:
+        data, _ = live.dumbbell_ply(2000, seed=94)
+        cid = c.post("/v1/clouds", files={"file": ("p.ply", data)}).json()["id"]
+        r = c.post("/v1/jobs", json={"cloud_id": cid, "spec": {"grid": {"spacing": 1e-300}}})
+    assert r.status_code == 422 and r.json()["code"] == "limit_exceeded", r.text
+    detail = r.json()["detail"]
+    assert detail.startswith("the grid would have more than 1,000,000,000,000,000,000 nodes (spacing 1e-300), "
+                             "more than spec.grid.max_nodes = "), detail
+    assert " MB" not in detail and "in Ω" not in detail and detail.count(";") == 0
+
+
 def test_the_eigensolve_checks_the_exact_size_again(small_limits):
     """A message that bypassed the API's estimate (here: sent directly) fails before the eigensolve allocates."""
     svc = small_limits
