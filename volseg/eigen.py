@@ -268,7 +268,11 @@ def canonical_null_space(
     # count as one, and the kernel is then left alone below)
     count, piece = connected_components(stiffness, directed=False)
     if count < z:
-        log.warning("%d zero eigenvalues but %d pieces: the kernel is left as the solver gave it", z, count)
+        # (pieces of Ω a grid spacing apart are one piece of the B-splines' graph, their supports overlap,
+        # and the segmentation stage, which counts Ω's own pieces, may report more)
+        log.warning("%d eigenvalues are zero, but the matrices' graph has only %d connected pieces (pieces of Ω "
+                    "that the B-splines' supports join, coupled weakly): the kernel is left as the solver gave it",
+                    z, count)
         return vals, vecs, 0
     unit_mass = np.asarray(mass @ np.ones(mass.shape[0])).ravel()
     piece_mass = np.bincount(piece, weights=unit_mass, minlength=count)
