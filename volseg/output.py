@@ -23,10 +23,12 @@ def _hex_colours(*codes: str) -> np.ndarray:
     return np.array([[int(c[i: i + 2], 16) for i in (1, 3, 5)] for c in codes], dtype=np.uint8)
 
 
-#: Okabe–Ito (colour-blind safe; black moved last), then Paul Tol's "muted" scheme
-#: for more labels; labels beyond its length cycle through it.
+#: Okabe–Ito (colour-blind safe) with grey for its black — the variant of the R Graphics Cookbook,
+#: because black vanishes on the page's and the previews' dark background and the eighth label is
+#: common (the benchmark's automatic partitions have 7.3 regions on average) — then Paul Tol's
+#: "muted" scheme for more labels; labels beyond its length cycle through it.
 LABEL_PALETTE = np.concatenate([
-    _hex_colours("#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#000000"),
+    _hex_colours("#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"),
     _hex_colours("#CC6677", "#332288", "#DDCC77", "#117733", "#88CCEE", "#882255", "#44AA99", "#999933",
                  "#AA4499"),
 ])

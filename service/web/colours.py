@@ -1,7 +1,7 @@
 """Colours shared by the page and ``preview.png``.
 
-Labels use :data:`volseg.output.LABEL_PALETTE` (Okabe–Ito, then Paul Tol's muted
-scheme: colour-blind safe), exactly the colours the labelled PLY carries.
+Labels use :data:`volseg.output.LABEL_PALETTE` (Okabe–Ito with grey for black, then Paul
+Tol's muted scheme: colour-blind safe), exactly the colours the labelled PLY carries.
 Eigenfunctions use one diverging map, ColorBrewer's 9-class *RdBu* reversed: blue for
 negative, a light grey for zero (the nodal set), red for positive — also readable
 with the common colour-vision deficiencies.  Values are scaled symmetrically,

@@ -124,6 +124,30 @@ def test_palette_is_the_ply_palette(client):
     assert len(pal["diverging"]) >= 3
 
 
+def test_the_first_labels_stand_out_from_the_views_background():
+    """The colours of labels 0-7 (automatic partitions have 7.3 regions on the benchmark) contrast by
+    at least 2.5:1 (WCAG relative luminance) with the dark background of the page's view and of
+    preview.png, and are told apart from one another and from the unlabelled grey; the palette's
+    black (1.46:1) made the eighth region vanish."""
+    from service.web.colours import BACKGROUND
+
+    def luminance(rgb):
+        c = np.asarray(rgb, dtype=np.float64) / 255.0
+        c = np.where(c <= 0.03928, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        return float(c @ [0.2126, 0.7152, 0.0722])
+
+    background = luminance([int(BACKGROUND[i:i + 2], 16) for i in (1, 3, 5)])
+    css = (live.REPO / "service" / "web" / "static" / "style.css").read_text()
+    assert f"--view-bg: {BACKGROUND.lower()};" in css.lower()  # the page's view has the previews' background
+    first = LABEL_PALETTE[:8]
+    for rgb in first:
+        lum = luminance(rgb)
+        assert (max(lum, background) + 0.05) / (min(lum, background) + 0.05) >= 2.5, rgb
+    colours = np.vstack([first, UNLABELLED_COLOUR]).astype(np.int64)
+    gaps = np.abs(colours[:, None, :] - colours[None, :, :]).sum(axis=2)
+    assert gaps[np.triu_indices(len(colours), 1)].min() >= 60
+
+
 def test_static_files_are_package_data():
     config = tomllib.loads((live.REPO / "pyproject.toml").read_text())
     globs = config["tool"]["setuptools"]["package-data"]["service"]
@@ -572,10 +596,10 @@ def test_a_cad_stl_shows_its_vertices_and_the_points_added_on_its_faces(browser,
         # its vertices alone, and back: the option uploads the file again, as ?mesh=vertices / auto
         with p.page.expect_response(lambda r: "/v1/clouds?mesh=vertices" in r.url and r.status == 201):
             p.page.check("#mesh-vertices")
-        p.page.wait_for_function("document.getElementById('cloud-points').textContent === '24'")
+        p.page.wait_for_function("() => document.getElementById('cloud-points').textContent === '24'")
         with p.page.expect_response(lambda r: "/v1/clouds?mesh=auto" in r.url and r.status == 201):
             p.page.uncheck("#mesh-vertices")
-        p.page.wait_for_function("document.getElementById('cloud-points').textContent.includes('added on the faces')")
+        p.page.wait_for_function("() => document.getElementById('cloud-points').textContent.includes('added on the faces')")
         # a mesh's result offers its face labels too: the API's, one per triangle
         job_id = p.run_job(path)
         assert p.page.is_visible("#dl-faces")
@@ -621,10 +645,10 @@ def test_a_slow_earlier_upload_does_not_overwrite_a_later_one(browser, service, 
     try:
         p.page.route("**/v1/clouds?mesh=auto", lambda route: held.append(route))
         p.page.set_input_files("#file", str(path))
-        p.page.wait_for_function("document.getElementById('cloud-status').textContent.startsWith('Uploading')")
+        p.page.wait_for_function("() => document.getElementById('cloud-status').textContent.startsWith('Uploading')")
         with p.page.expect_response(lambda r: "/v1/clouds?mesh=vertices" in r.url and r.status == 201):
             p.page.check("#mesh-vertices")
-        p.page.wait_for_function("document.getElementById('cloud-points').textContent === '24'")
+        p.page.wait_for_function("() => document.getElementById('cloud-points').textContent === '24'")
         assert len(held) == 1
         with p.page.expect_response(lambda r: "/v1/clouds?mesh=auto" in r.url and r.status == 201):
             held[0].continue_()

@@ -30,9 +30,11 @@ from volseg.output import (
 
 RNG = np.random.default_rng(7)
 
+# Okabe–Ito with grey for its black (the R Graphics Cookbook's colour-blind palette): black vanishes
+# on the page's dark view
 OKABE_ITO = np.array([
     [0xE6, 0x9F, 0x00], [0x56, 0xB4, 0xE9], [0x00, 0x9E, 0x73], [0xF0, 0xE4, 0x42],
-    [0x00, 0x72, 0xB2], [0xD5, 0x5E, 0x00], [0xCC, 0x79, 0xA7], [0x00, 0x00, 0x00],
+    [0x00, 0x72, 0xB2], [0xD5, 0x5E, 0x00], [0xCC, 0x79, 0xA7], [0x99, 0x99, 0x99],
 ], dtype=np.uint8)
 
 
@@ -58,7 +60,7 @@ def _read_vertex(data: bytes) -> np.ndarray:
 # --------------------------------------------------------------------------- palette
 
 
-def test_palette_is_okabe_ito_then_tol_muted():
+def test_palette_is_okabe_ito_with_grey_then_tol_muted():
     assert LABEL_PALETTE.dtype == np.uint8 and LABEL_PALETTE.shape == (17, 3)
     np.testing.assert_array_equal(LABEL_PALETTE[:8], OKABE_ITO)
     np.testing.assert_array_equal(LABEL_PALETTE[8], [0xCC, 0x66, 0x77])  # Tol muted "rose"
