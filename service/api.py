@@ -301,13 +301,14 @@ def ingest_cloud(svc: Services, data: bytes, fmt: str | None, filename: str | No
         }
         _put(svc, "clouds", cid, arrays, meta)
     key = upload_key(cid, cloud.format, name, props)
+    upload = {"cloud": cid, "format": cloud.format, "filename": name, "properties": names}
     if not svc.store.exists("uploads", key):
-        _put(svc, "uploads", key, {} if props is None else {"properties": props},
-             {"cloud": cid, "format": cloud.format, "filename": name, "properties": names})
-    svc.jobs.set_cloud_upload(cid, _upload_owner(svc, owner), key, time.time())
+        _put(svc, "uploads", key, {} if props is None else {"properties": props}, upload)
+    at = time.time()
+    svc.jobs.set_cloud_upload(cid, _upload_owner(svc, owner), key, at)
     if owner is not None and _keys_on(svc):
         svc.jobs.add_cloud_owner(cid, owner)
-    return _cloud_view(cid, svc.store.meta("clouds", cid), _client_upload(svc, cid, owner))
+    return _cloud_view(cid, svc.store.meta("clouds", cid), {**upload, "key": key, "at": at})
 
 
 def _put(svc: Services, kind: str, key: str, arrays: dict, meta: dict) -> None:

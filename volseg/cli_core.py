@@ -391,7 +391,7 @@ def _check_eigensolve_memory(dens, eigen: EigenParams, max_memory_mb: float | No
 
     from .costs import eigensolve_memory_mb
 
-    nodes = int(dens.stats.get("nodes_in_omega") or int((dens.phi >= 1.0).sum()))
+    nodes = dens.nodes_in_omega
     need = eigensolve_memory_mb(nodes, eigen.k)
     limit = max_memory_mb if max_memory_mb is not None else psutil.virtual_memory().available / 2**20
     if need > limit:

@@ -69,6 +69,11 @@ class DensityResult:
     def omega_mask(self) -> np.ndarray:
         return self.phi >= 1.0
 
+    @property
+    def nodes_in_omega(self) -> int:
+        """Grid nodes in Ω = {φ ≥ 1}: the eigenproblem's size (from the stats, else counted)."""
+        return int(self.stats.get("nodes_in_omega") or np.count_nonzero(self.omega_mask))
+
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict]:
         arrays = {"points": self.points, "inverse": self.inverse, "radii": self.radii, "phi": self.phi}
         meta = {"b": self.b, "grid": self.grid.to_dict(), "stats": self.stats}

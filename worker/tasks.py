@@ -407,8 +407,7 @@ def _check_exact_limits(dens, ep: P.EigenParams) -> None:
     """The up-front estimate's limits again, with the exact nodes in Ω, before anything is allocated."""
     from service.limits import exact_violations
 
-    n_omega = int(dens.stats.get("nodes_in_omega") or int((dens.phi >= 1.0).sum()))
-    problems = exact_violations(n_omega, ep, S)
+    problems = exact_violations(dens.nodes_in_omega, ep, S)
     if problems:
         raise LimitExceeded("; ".join(problems) + " — use a coarser grid", where="grid")
 
