@@ -1,8 +1,10 @@
 """What the thickness channel costs: both measures and the automatic segmentation with and without it.
 
-    python benchmarks/bench_thickness.py [--repeat 3] [--models dumbbell bunny-res2 bunny]
+    python benchmarks/bench_thickness.py [--repeat 3] [--models dumbbell bunny-res2 bunny horse]
 
-For each cloud: density and eigen stage with the defaults (not timed), then the local thickness of
+For each cloud: density and eigen stage with the defaults (not timed), then the solid Ω encloses
+(:func:`volseg.creases.enclosed_solid`: where the shell leaks, the balls that seal it, with the
+radius that did), the local thickness of
 the filled shape (:func:`volseg.thickness.local_thickness`, the default measure), the shape
 diameter of the solid Ω bounds (:func:`volseg.thickness.shape_diameter`; the solid and normals
 are computed before the clock starts) and ``compute_segmentation(regions='auto')`` with the
@@ -24,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from volseg.creases import enclosed_solid  # noqa: E402
 from volseg.io import read_cloud  # noqa: E402
 from volseg.params import EigenParams, SegmentationParams  # noqa: E402
 from volseg.pipeline import compute_density, compute_eigen, compute_segmentation  # noqa: E402
@@ -36,6 +39,7 @@ CLOUDS = {
     "dumbbell": ROOT / "samples" / "dumbbell.ply",
     "bunny-res2": BUNNY / "bun_zipper_res2.ply",
     "bunny": BUNNY / "bun_zipper.ply",
+    "horse": ROOT.parent / "shared" / "data" / "models" / "horse" / "horse_cyberware.ply",
 }
 
 
@@ -54,10 +58,10 @@ def main() -> None:
     ap.add_argument("--models", nargs="*", default=list(CLOUDS))
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    print("| cloud | points | nodes of Ω | grid nodes | local thickness s | rays | shape diameter s "
-          "| auto segmentation s | without thickness s | regions (with / without) "
+    print("| cloud | points | nodes of Ω | grid nodes | solid s (sealed at r) | local thickness s | rays "
+          "| shape diameter s | auto segmentation s | without thickness s | regions (with / without) "
           "| K = 5 from-auto s | K = 5 hierarchy s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in a.models:
         path = CLOUDS[name]
         if not path.exists():
@@ -68,9 +72,11 @@ def main() -> None:
         dens = compute_density(points)
         eig = compute_eigen(dens, EigenParams())
         ctx = _StageContext(dens, eig)
+        t_solid, enclosure = _fastest(lambda: enclosed_solid(ctx.mask), a.repeat)
+        sealed = f" (r = {enclosure.sealed_radius})" if enclosure.sealed_radius else ""
         if ctx.solid is None:
-            print(f"| {name} | {len(points)} | {ctx.omega_index.size} | {ctx.mask.size} | the shell encloses nothing "
-                  "| | | | | | | |")
+            print(f"| {name} | {len(points)} | {ctx.omega_index.size} | {ctx.mask.size} | {t_solid:.2f} | the shell "
+                  "encloses nothing | | | | | | | |")
             continue
         normals = ctx.normals
         t_lt, _ = _fastest(lambda: local_thickness(filled_shape(ctx.mask, ctx.solid)), a.repeat)
@@ -80,7 +86,8 @@ def main() -> None:
             lambda: compute_segmentation(dens, eig, SegmentationParams(regions="auto", thickness_weight=0)), a.repeat)
         five = {mode: _fastest(lambda: compute_segmentation(dens, eig, SegmentationParams(
             regions=5, algorithm="recursive", fixed_k=mode)), a.repeat)[0] for mode in ("from-auto", "hierarchy")}
-        print(f"| {name} | {len(points):,} | {ctx.omega_index.size:,} | {ctx.mask.size:,} | {t_lt:.2f} "
+        print(f"| {name} | {len(points):,} | {ctx.omega_index.size:,} | {ctx.mask.size:,} | {t_solid:.2f}{sealed} "
+              f"| {t_lt:.2f} "
               f"| {7 * ctx.omega_index.size:,} | {t_sd:.2f} "
               f"| {t_on:.2f} | {t_off:.2f} | {len(on.regions)} / {len(off.regions)} "
               f"| {five['from-auto']:.2f} | {five['hierarchy']:.2f} |")

@@ -281,7 +281,9 @@ class Segmentation(BaseModel):
     thickness: dict = Field(description="The thickness channel of recursive splits: enabled, applied (false "
                             "with a reason for Algorithms 1 and 2, and when Ω encloses nothing and open_shell is "
                             "'skip' (or 'auto' decided 'skip') or the measure is the shape diameter), weight, "
-                            "smoothing, measure, open_shell, enclosed, open_shell_used and scatter (when Ω "
+                            "smoothing, measure, open_shell, enclosed, enclosed_fraction (the nodes Ω encloses, as a "
+                            "share of its own) and sealed_radius (when a leaky shell was sealed: the radius of the "
+                            "ball, grid spacings, that its holes stop), open_shell_used and scatter (when Ω "
                             "encloses nothing: the value used, and the points' surface scatter that 'auto' "
                             "decided by), median_diameter (model units) (docs/method.md §6).")
     part_merge: dict = Field(description="Regions merged across boundaries that are no part boundary (regions "

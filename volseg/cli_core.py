@@ -565,7 +565,10 @@ def cmd_segment(a) -> int:
             filled = ", the open shell taken as filled" + (f": scatter {th['scatter']:.2f}" if "scatter" in th else "")
         features += (f" + thickness ({th['measure']}, weight {th['weight']:g}, "
                      f"median {th['median_diameter']:.3g}{filled})")
-        if th.get("enclosed") and th.get("enclosed_fraction", 1.0) < SMALL_ENCLOSURE:
+        if th.get("sealed_radius"):  # a leaky shell sealed (volseg.creases.sealed_solid)
+            features += (f" (Ω's shell leaks: a ball of {th['sealed_radius']} grid spacings does not pass its holes "
+                         f"and finds {100 * th['enclosed_fraction']:.3g} % of Ω inside)")
+        elif th.get("enclosed") and th.get("enclosed_fraction", 1.0) < SMALL_ENCLOSURE:
             features += (f" (Ω encloses only {100 * th['enclosed_fraction']:.2g} % of itself: if most points "
                          "are in one region, try --thickness-weight 0)")
     elif th.get("enabled") and th.get("reason"):

@@ -195,6 +195,27 @@ def rotated_points(points: np.ndarray, seed: int | None) -> np.ndarray:
     return (pts - centre) @ Rotation.random(random_state=int(seed)).as_matrix().T + centre
 
 
+def holed_points(points: np.ndarray, holes: int, radius: float, seed: int = 0) -> np.ndarray:
+    """The indices of ``points`` that ``holes`` round holes leave: the points within ``radius`` × the
+    bounding-box diagonal of any of ``holes`` centres (points drawn at random, ``seed``) are gone.
+
+    A real scan of a closed surface misses patches the scanner did not see (the base of the
+    Stanford bunny, patches of the Cyberware horse); punching holes in the benchmark's closed
+    models measures what such holes cost (docs/evaluation.md, "Holes").  ``holes = 0`` keeps
+    every point.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if holes <= 0 or radius <= 0:
+        return np.arange(pts.shape[0])
+    from scipy.spatial import cKDTree
+
+    diagonal = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    rng = np.random.default_rng(seed)
+    centres = pts[rng.choice(pts.shape[0], size=min(int(holes), pts.shape[0]), replace=False)]
+    near, _ = cKDTree(centres).query(pts, k=1)
+    return np.flatnonzero(near > radius * diagonal)
+
+
 def benchmark_points(model: "BenchmarkModel", config: "BenchmarkConfig") -> np.ndarray:
     """The point cloud a benchmark run gives the pipeline for ``model``: its mesh vertices with the noise of
     ``config`` (seed ``config.seed`` + model id), then turned by its rotation (seed ``config.rotation`` +
@@ -206,6 +227,21 @@ def benchmark_points(model: "BenchmarkModel", config: "BenchmarkConfig") -> np.n
         samples = surface_gap_samples(points, model.mesh.faces)
         points = np.concatenate([points, samples.points]) if samples.points.shape[0] else points
     return points
+
+
+def benchmark_cloud(model: "BenchmarkModel", config: "BenchmarkConfig") -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`benchmark_points` with the holes of ``config`` punched (:func:`holed_points`, seed
+    ``config.seed`` + model id); for every vertex of the mesh the point whose label it takes (its own, or
+    in a hole the nearest point left); and how many points the holes took."""
+    points = benchmark_points(model, config)
+    n = model.mesh.n_vertices
+    if config.holes <= 0:
+        return points, np.arange(n), 0
+    kept = holed_points(points, config.holes, config.hole_radius, config.seed + int(model.model_id))
+    from scipy.spatial import cKDTree
+
+    _, vertex_point = cKDTree(points[kept]).query(points[:n], k=1)
+    return points[kept], np.asarray(vertex_point, dtype=np.int64), int(points.shape[0] - kept.size)
 
 
 # ----------------------------------------------------------------------------- cache
@@ -319,6 +355,11 @@ class BenchmarkConfig:
     rotation : int or None
         When set, every model is turned by a random rotation before the pipeline (seed
         ``rotation + int(m)``, :func:`rotated_points`); None keeps the models' own pose.
+    holes : int
+        Round holes punched in every cloud (:func:`holed_points`; 0 = none); a vertex in a hole
+        takes the label of the nearest point left.
+    hole_radius : float
+        Their radius, as a fraction of the bounding-box diagonal.
     surface_samples : bool
         Add to the vertices the points a mesh upload gets on its faces where its vertices
         leave gaps (:func:`volseg.sampling.surface_gap_samples`, the service's and the
@@ -341,6 +382,8 @@ class BenchmarkConfig:
     noise: float = 0.0
     seed: int = 0
     rotation: int | None = None
+    holes: int = 0
+    hole_radius: float = 0.03
     surface_samples: bool = False
     inner_unknowns_fallback: bool = True
     fallback_spacing_factors: tuple = (0.85, 1.2)
@@ -352,6 +395,9 @@ class BenchmarkConfig:
         # a negative noise would silently score the clean points, a NaN fail every model one by one
         if not (np.isfinite(self.noise) and self.noise >= 0):
             raise ValueError(f"the noise must be a finite fraction >= 0 of the bounding-box diagonal (got {self.noise})")
+        if self.holes < 0 or not (np.isfinite(self.hole_radius) and 0 < self.hole_radius < 1):
+            raise ValueError(f"the holes must be >= 0 and their radius a fraction in (0, 1) of the bounding-box "
+                             f"diagonal (got {self.holes}, {self.hole_radius})")
 
     def to_dict(self) -> dict:
         return {
@@ -361,6 +407,7 @@ class BenchmarkConfig:
             "rotation": self.rotation,
             # only when on: the runs made before the option existed read the vertices alone, as the default does
             **({"surface_samples": True} if self.surface_samples else {}),
+            **({"holes": self.holes, "hole_radius": self.hole_radius} if self.holes else {}),
             "protocols": list(self.protocols),
             "density": self.density.model_dump(mode="json"),
             "grid": self.grid.model_dump(mode="json"),
@@ -505,7 +552,7 @@ def evaluate_model(
 
     cache = cache if cache is not None else StageCache(None)
     t0 = time.perf_counter()
-    points = benchmark_points(model, config)
+    points, vertex_point, in_holes = benchmark_cloud(model, config)
     dens, eig, info = _stages(points, config, cache)
     t1 = time.perf_counter()
     counts = model.human_segment_counts
@@ -520,13 +567,14 @@ def evaluate_model(
 
     context = MeshMetricsContext(model.mesh)
     humans = [context.prepare(h) for h in model.human]
-    n = model.mesh.n_vertices  # the vertices' labels; surface samples, if any, come after them
-    faces_of = {r: face_segmentation(model.mesh, res.labels[:n]) for r, res in by_request.items()}
+    # the vertices' labels (surface samples, if any, come after them; a vertex in a hole takes its nearest point's)
+    faces_of = {r: face_segmentation(model.mesh, res.labels[vertex_point]) for r, res in by_request.items()}
     record = {
         "model_id": model.model_id,
         "category": model.category,
         "points": int(model.mesh.n_vertices),
-        "surface_samples": int(points.shape[0] - n),
+        "surface_samples": int(points.shape[0] + in_holes - model.mesh.n_vertices),
+        **({"points_in_holes": in_holes} if config.holes else {}),
         "faces": int(model.mesh.n_faces),
         "human": counts,
         "eigen": {
@@ -743,7 +791,9 @@ def _variant(config: dict) -> list[str]:
     """What sets a run apart from a clean one of the vertices in the models' own pose, in words."""
     noise = config.get("noise") or 0.0
     rotation = config.get("rotation")
+    holes = config.get("holes") or 0
     return ([f"noise {100 * noise:g} %"] * bool(noise) + [f"rotated (seed {rotation})"] * (rotation is not None)
+            + [f"{holes} holes of {100 * config.get('hole_radius', 0):g} %"] * bool(holes)
             + ["surface samples"] * bool(config.get("surface_samples")))
 
 
@@ -982,14 +1032,16 @@ def render_model(
     """Segment one benchmark model with ``regions='auto'`` and draw it with the first eigenfunctions."""
     from .segment import segment_eigenfunctions
 
-    points = benchmark_points(model, config)
+    points, vertex_point, _ = benchmark_cloud(model, config)
     dens, eig, _ = _stages(points, config, cache)
     seg = segment_eigenfunctions(dens, eig, config.segmentation.model_copy(update={"regions": "auto"}))
     n = model.mesh.n_vertices  # drawn and scored at the vertices (surface samples come after them)
-    m = score_point_labels(MeshMetricsContext(model.mesh), model.mesh, seg.labels[:n], model.human)
+    m = score_point_labels(MeshMetricsContext(model.mesh), model.mesh, seg.labels[vertex_point], model.human)
     title = (f"PSB {model.model_id} ({model.category}), {config.eigen.method}: K = {len(seg.regions)}, "
              f"1−RI {m['RI_error']:.3f}, Hamming {m['HD']:.3f}")
-    return render_figure(points[:n], seg.labels[:n], eig.point_values[:n], path, title,
+    # every vertex drawn, one in a hole with its nearest point's label and eigenfunction values
+    vertices = benchmark_points(model, config)[:n] if config.holes else points[:n]
+    return render_figure(vertices, seg.labels[vertex_point], eig.point_values[vertex_point], path, title,
                          human=human_point_labels(model))
 
 
@@ -1078,6 +1130,8 @@ def cmd_evaluate(a) -> int:
             noise=a.noise / 100.0,
             seed=a.seed,
             rotation=a.rotate,
+            holes=a.holes,
+            hole_radius=a.hole_radius / 100.0,
             surface_samples=a.surface_samples,
         )
     except ValueError as exc:
@@ -1125,7 +1179,7 @@ def cmd_evaluate(a) -> int:
     if a.pictures:
         cache = StageCache(None if a.no_cache else a.cache_dir)
         for model in load_models(psb, a.picture_models.split(",")):
-            suffix = f"_noise{a.noise:g}" if a.noise else ""
+            suffix = (f"_noise{a.noise:g}" if a.noise else "") + (f"_holes{a.holes}" if a.holes else "")
             path = render_model(model, config, cache, Path(a.pictures) / f"psb_{model.model_id}_{a.method}{suffix}.png")
             print(f"wrote {path}")
     return 0
@@ -1155,6 +1209,11 @@ def register(sub) -> None:
     p.add_argument("--rotate", type=int, default=None, metavar="SEED",
                    help="turn every model by a random rotation first (model m: seed SEED + m), to measure what the "
                         "results owe to the models' canonical pose (default: their own pose)")
+    p.add_argument("--holes", type=int, default=0,
+                   help="punch this many round holes in every cloud (centres drawn with the noise seed), as a "
+                        "scanner leaves unseen patches; a vertex in a hole takes its nearest point's label")
+    p.add_argument("--hole-radius", type=float, default=3.0,
+                   help="the holes' radius, per cent of the bounding-box diagonal")
     p.add_argument("--surface-samples", action="store_true",
                    help="add the points a mesh upload gets on its faces where its vertices leave gaps (the "
                         "service's ?mesh=auto; 4 of the 38 models) and score the vertices' labels: not the "

@@ -252,12 +252,12 @@ def _conductivity(dens: DensityResult, params: EigenParams):
         return None, {}
     from scipy.spatial import cKDTree
 
-    from .creases import crease_conductivity, outward_normals, solid_of_shell
+    from .creases import crease_conductivity, enclosed_solid, outward_normals
     from .segment import knn_graph
     from .surface import inverse_distance_weights
 
     points = np.asarray(dens.points, dtype=np.float64)
-    solid = solid_of_shell(np.asarray(dens.phi) >= 1.0)
+    solid = enclosed_solid(np.asarray(dens.phi) >= 1.0).solid
     if solid is None:
         log.warning("conductivity 'crease' skipped: Ω encloses nothing, so the normals cannot be oriented")
         return None, {"conductivity": "none (the shell encloses nothing)"}

@@ -327,18 +327,27 @@ def test_invalid_parameters_are_one_line_naming_the_option(tmp_path):
         assert "--spacing-factor: Input should be greater than 0.1" in r.stderr and "pydantic.dev" not in r.stderr
 
 
-def test_a_shell_that_encloses_almost_nothing_is_reported(tmp_path):
-    """The Stanford bunny's scan has holes in its base, so its shell encloses 6 grid nodes of 23,379
-    (pockets, not the body): the summary and the log say so and name --thickness-weight 0, with the
-    share the job's stats carry; the dumbbell's shell encloses its balls and says nothing."""
+def test_a_leaky_shell_is_sealed_and_a_thin_wall_reported(tmp_path):
+    """The Stanford bunny's scan has holes in its base, so its shell encloses 6 grid nodes of 23,379 — but a
+    ball of two grid spacings does not pass them, and what it leaves inside (more than Ω itself: the
+    body) is the solid; the summary says so, with the job's figures.  PSB Table 156's thin top and legs
+    are filled by the shell, which encloses a few pockets and nothing a ball finds: the summary and the
+    log say so and name --thickness-weight 0.  The dumbbell's shell encloses its balls and says nothing."""
     from volseg.segment.stage import SMALL_ENCLOSURE
 
     bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
     r = _volseg("segment", str(bunny), "-o", str(tmp_path / "b.ply"), "--regions", "auto")
     assert r.returncode == 0, r.stderr
+    found = re.search(r"Ω's shell leaks: a ball of (\d+) grid spacings does not pass its holes and finds "
+                      r"([0-9.]+) % of Ω inside", r.stdout)
+    assert found and found.group(1) == "2" and float(found.group(2)) > 100, r.stdout
+    assert "encloses only" not in r.stdout + r.stderr
+    table = shared_path("psb", "off", "156.off")
+    r = _volseg("segment", str(table), "-o", str(tmp_path / "t.ply"), "--regions", "auto", "--mesh", "vertices")
+    assert r.returncode == 0, r.stderr
     found = re.search(r"Ω encloses only ([0-9.e-]+) % of itself: if most points are in one region, try "
                       r"--thickness-weight 0", r.stdout)
     assert found and 0 < float(found.group(1)) < 100 * SMALL_ENCLOSURE, r.stdout
-    assert "Ω encloses only" in r.stderr and "thickness_weight 0" in r.stderr
+    assert "Ω encloses only" in r.stderr and "thickness_weight 0" in r.stderr and "leaks: a ball" not in r.stdout
     r = _volseg("segment", str(SAMPLE), "-o", str(tmp_path / "d.ply"), "--regions", "auto")
-    assert r.returncode == 0 and "encloses only" not in r.stdout + r.stderr, r.stdout + r.stderr
+    assert r.returncode == 0 and "encloses only" not in r.stdout + r.stderr and "leaks" not in r.stdout, r.stdout

@@ -46,6 +46,49 @@ def test_solid_of_a_closed_shell_and_none_for_an_open_one():
     assert C.solid_of_shell(open_shell) is None
 
 
+def _ball_grid(n: int = 41):
+    x = (np.arange(n) - n // 2)[:, None, None]
+    y, z = x.transpose(1, 0, 2), x.transpose(2, 1, 0)
+    return x, y, z, np.sqrt(x**2 + y**2 + z**2)
+
+
+def test_a_shell_with_a_hole_is_sealed_by_the_smallest_ball_that_does_not_pass_it():
+    """A sphere's shell (radius 12 spacings, 3 thick) with a cap of opening radius ~6 cut off leaks: no
+    solid of its own.  Balls of radius 2 and 3 pass the hole; the first radius that does not, 4 or 6, seals
+    it, and the solid is the ball's, but for the part of the hole the ball still reaches into (its volume
+    to 8 %, no node outside the sphere).  With the hole made too wide for the largest ball nothing is
+    sealed."""
+    x, y, z, r = _ball_grid()
+    shell = np.abs(r - 12) <= 1.5
+    holed = shell & (z < 10.5)  # the cap above z = 10.5: an opening of radius √(12² − 10.5²) ≈ 5.8
+    assert C.solid_of_shell(holed) is None
+    found = C.enclosed_solid(holed)
+    assert found.sealed_radius in (4, 6) and found.solid is not None
+    assert C.sealed_solid(holed, radii=(2, 3)) == (None, None)
+    assert found.solid.sum() == pytest.approx(4 / 3 * np.pi * 12**3, rel=0.08)
+    assert not found.solid[r > 13.6].any() and found.solid[(r < 10) & (z < 6)].all()
+    assert found.fraction == pytest.approx(np.count_nonzero(found.solid & ~holed) / holed.sum())
+    x, y, z, r = _ball_grid(61)
+    wide = (np.abs(r - 20) <= 1.5) & (z < 8)  # opening radius √(20² − 8²) ≈ 18.3 > the largest closing, 12
+    assert C.enclosed_solid(wide) == C.Enclosure(None, 0.0)
+
+
+def test_a_closed_shell_is_its_own_solid_and_thin_walls_are_not_sealed():
+    """A closed shell's solid is solid_of_shell's, not sealed.  A bowl (a hemisphere's shell) and two plates
+    two spacings apart (a thin wall's two sides) are not sealed: a ball from outside reaches into the
+    bowl at every radius, and the plates' gap is narrower than every ball but no cavity."""
+    x, y, z, r = _ball_grid()
+    shell = np.abs(r - 12) <= 1.5
+    found = C.enclosed_solid(shell)
+    assert found.sealed_radius is None and np.array_equal(found.solid, C.solid_of_shell(shell))
+    assert found.fraction > C.SMALL_ENCLOSURE
+    bowl = shell & (z < 0)
+    assert C.enclosed_solid(bowl) == C.Enclosure(None, 0.0)
+    plates = np.zeros((40, 40, 40), dtype=bool)
+    plates[5:35, 5:35, 18] = plates[5:35, 5:35, 21] = True
+    assert C.enclosed_solid(plates) == C.Enclosure(None, 0.0)
+
+
 def test_outward_normals_point_away_from_the_balls(two_balls_shell):
     pts, dens, grid, mask = two_balls_shell
     solid = C.solid_of_shell(mask)

@@ -307,6 +307,50 @@ def test_benchmark_points_add_the_noise_then_turn_per_model():
     assert BenchmarkConfig(rotation=5).to_dict()["rotation"] == 5 and BenchmarkConfig().to_dict()["rotation"] is None
 
 
+def test_holes_take_the_points_near_their_centres_and_their_vertices_the_nearest_label():
+    """--holes: the points within the radius (a fraction of the bounding-box diagonal) of any of the seeded
+    centres are gone — checked against every pairwise distance — the same seed punches the same holes,
+    and every vertex takes the label of the nearest point left (its own where it is kept)."""
+    from scipy.spatial.distance import cdist
+
+    from volseg.evaluate import BenchmarkConfig, benchmark_cloud, holed_points, load_models
+
+    model = load_models(shared_path("psb"), ["52"])[0]
+    vertices = model.mesh.vertices
+    diag = np.linalg.norm(np.ptp(vertices, axis=0))
+    kept = holed_points(vertices, 3, 0.05, seed=52)
+    assert np.array_equal(kept, holed_points(vertices, 3, 0.05, seed=52))
+    assert not np.array_equal(kept, holed_points(vertices, 3, 0.05, seed=53))
+    assert np.array_equal(holed_points(vertices, 0, 0.05), np.arange(len(vertices)))
+    rng = np.random.default_rng(52)  # the centres: three of the points, drawn with the seed
+    centres = vertices[rng.choice(len(vertices), size=3, replace=False)]
+    near = cdist(vertices, centres).min(axis=1) <= 0.05 * diag
+    assert np.array_equal(np.flatnonzero(~near), kept) and 0 < near.sum() < len(vertices) // 2
+    gone = np.flatnonzero(near)
+    config = BenchmarkConfig(holes=3, hole_radius=0.05, seed=0)  # model 52: seed 0 + 52
+    points, vertex_point, in_holes = benchmark_cloud(model, config)
+    assert np.array_equal(points, vertices[kept]) and in_holes == gone.size
+    assert np.array_equal(vertex_point[kept], np.arange(kept.size))
+    assert np.array_equal(vertex_point[gone], cdist(vertices[gone], points).argmin(axis=1))
+    assert config.to_dict()["holes"] == 3 and "holes" not in BenchmarkConfig().to_dict()
+    for bad in ({"holes": -1}, {"hole_radius": 0.0}, {"hole_radius": float("nan")}):
+        with pytest.raises(ValueError, match="holes must be >= 0"):
+            BenchmarkConfig(**bad)
+
+
+def test_a_sphere_with_a_hole_is_measured_as_the_ball_it_bounds():
+    """A unit sphere's points with the cap z > 0.9 taken (an opening of radius 0.44, six grid spacings):
+    its shell leaks, a ball of a few spacings does not pass the hole, and the local thickness is the
+    ball's, 2R = 2 (to the measure's level factor), as on the closed sphere — not the shell's few
+    spacings an open shell gets."""
+    sphere = shapes.sphere(2500, seed=3)
+    dens = compute_density(sphere[sphere[:, 2] < 0.9])
+    stats = compute_segmentation(dens, compute_eigen(dens, EigenParams(k=8)), SegmentationParams(regions="auto")).stats
+    th = stats["thickness"]
+    assert th["applied"] and th["enclosed"] is True and th["sealed_radius"] in (4, 6, 8)
+    assert th["enclosed_fraction"] > 0.5 and 1.7 < th["median_diameter"] < 2.2
+
+
 def test_negative_seeds_are_refused_before_any_model_runs(tmp_path, capsys):
     from volseg.cli import main
     from volseg.evaluate import BenchmarkConfig

@@ -179,6 +179,19 @@ def test_the_report_quotes_the_committed_figures():
         _check(f"ablations, {name}", ablations[label],
                [a[m] for m in GLANCE_COLUMNS] + [a["mean_regions"]] + [b[m] for m in GLANCE_COLUMNS], problems)
 
+    # holes punched in every cloud: both methods' averages
+    holes = _rows(_section("### Holes (`--holes`)"))
+    for label, name, protocol in [
+        ("volseg volumetric, auto, 4 holes of 3 %, mean K {k}", "volumetric_holes4", "auto"),
+        ("volseg volumetric, by-segmentation, 4 holes of 3 %", "volumetric_holes4", "by-segmentation"),
+        ("volseg surface, auto, 4 holes of 3 %, mean K {k}", "surface_holes4", "auto"),
+        ("volseg surface, by-segmentation, 4 holes of 3 %", "surface_holes4", "by-segmentation"),
+    ]:
+        sh = _summary(_result(name), protocol)
+        label = label.format(k=f"{sh.get('mean_regions', 0):.1f}")
+        assert label in holes, f"no row {label!r} in the holes section"
+        _check(label, holes[label], [sh[m] for m in MAIN_COLUMNS] + [sh["models"]], problems)
+
     # meshes read with their faces: the averages of both methods, volumetric − surface, the four models
     samples, surface_samples = _result("volumetric_surface_samples"), _result("surface_surface_samples")
     section = _section("### Meshes read with their faces (`--surface-samples`)")

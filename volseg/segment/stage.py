@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..creases import crease_capacities, solid_normals, solid_of_shell
+from ..creases import SMALL_ENCLOSURE, Enclosure, crease_capacities, enclosed_solid, solid_normals
 from ..errors import InputError, NumericalError
 from ..params import SegmentationParams
 from ..radii import surface_scatter
@@ -46,11 +46,6 @@ from .split_bregman import (
 
 log = logging.getLogger(__name__)
 
-#: An enclosed volume below this share of Ω's nodes is reported as small (``enclosed_fraction``): the
-#: thin walls of the benchmark's tables, cups and glasses enclose 0.06–1.2 % of their Ω in pockets
-#: within the wall, a closed surface whose shell leaks (the Cyberware horse: 4 nodes of 142,447) as
-#: little, and a closed solid's shell 5–190 %.
-SMALL_ENCLOSURE = 0.02
 
 __all__ = ["auto_modes", "segment_eigenfunctions", "segment_eigenfunctions_many"]
 
@@ -157,23 +152,26 @@ class _StageContext:
         return dict(self._omega_pieces[min_nodes])
 
     @cached_property
-    def solid(self) -> np.ndarray | None:
-        """:func:`solid_of_shell` of Ω; None when Ω encloses nothing."""
-        return solid_of_shell(self.mask)
-
-    @cached_property
-    def enclosed_fraction(self) -> float:
-        """The grid nodes Ω encloses, as a share of Ω's own (0 when it encloses nothing); below
-        :data:`SMALL_ENCLOSURE` warned of once."""
-        if self.solid is None:
-            return 0.0
-        fraction = float(np.count_nonzero(self.solid & ~self.mask)) / max(int(self.omega_index.size), 1)
-        if fraction < SMALL_ENCLOSURE:
+    def enclosure(self) -> Enclosure:
+        """:func:`enclosed_solid` of Ω (a leaky shell sealed); a small enclosure left is warned of once."""
+        found = enclosed_solid(self.mask)
+        if found.solid is not None and found.sealed_radius is None and found.fraction < SMALL_ENCLOSURE:
             log.warning("Ω encloses only %.3g %% of its own nodes: a thin wall, or a closed surface whose shell "
-                        "leaks; the thickness channel then measures little more than the shell, and if a closed "
-                        "shape's parts come out wrong (one region holding most points), try thickness_weight 0",
-                        100 * fraction)
-        return fraction
+                        "leaks through holes too wide for the balls that seal one; the thickness channel then "
+                        "measures little more than the shell, and if a closed shape's parts come out wrong (one "
+                        "region holding most points), try thickness_weight 0", 100 * found.fraction)
+        return found
+
+    @property
+    def solid(self) -> np.ndarray | None:
+        """The solid Ω encloses (:attr:`enclosure`); None when it encloses nothing."""
+        return self.enclosure.solid
+
+    @property
+    def enclosed_fraction(self) -> float:
+        """The grid nodes Ω encloses, as a share of Ω's own (0 when it encloses nothing; below
+        :data:`~volseg.creases.SMALL_ENCLOSURE` a thin wall, or a shell whose holes no ball sealed)."""
+        return self.enclosure.fraction
 
     @cached_property
     def normals(self) -> np.ndarray | None:
@@ -240,7 +238,10 @@ class _StageContext:
         """``enclosed``, and where Ω encloses nothing the ``open_shell`` value used (and with ``'auto'``
         the ``scatter`` it was decided by), for the stats entries."""
         if self.solid is not None:
-            return {"enclosed": True, "enclosed_fraction": self.enclosed_fraction}
+            info = {"enclosed": True, "enclosed_fraction": self.enclosed_fraction}
+            if self.enclosure.sealed_radius is not None:
+                info["sealed_radius"] = self.enclosure.sealed_radius
+            return info
         info = {"enclosed": False, "open_shell_used": self.open_shell(params)}
         if params.open_shell == "auto":
             info["scatter"] = self.scatter
