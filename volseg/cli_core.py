@@ -191,6 +191,10 @@ def add_segment_options(p: argparse.ArgumentParser, regions: bool = True,
                         "('skip'), take Ω itself as the filled shape for both ('as-filled': better on noisy "
                         "thin walls, worse on open scans), or 'as-filled' when the points scatter off their "
                         "surface by more than --open-shell-scatter, else 'skip' ('auto')")
+    g.add_argument("--no-seal-leaks", action="store_true",
+                   help="where the shell encloses almost nothing, do not seal it with the smallest ball that "
+                        "does not pass its holes (a scan of a closed object with holes): the solid is only what "
+                        "Ω itself encloses")
     g.add_argument("--open-shell-scatter", type=float, default=s.open_shell_scatter,
                    help="--open-shell auto: the surface scatter (median √(λ0/λ1) of 16-neighbour covariances; "
                         "0 on a plane, about 0.5 for noise of half a point spacing) above which a shell that "
@@ -257,7 +261,7 @@ def segment_params(a, regions: int | str | None = None) -> SegmentationParams:
                               sub_part_width=a.sub_part_width, fixed_k=a.fixed_k,
                               thickness_weight=a.thickness_weight, thickness_smoothing=a.thickness_smoothing,
                               thickness_measure=a.thickness_measure, open_shell=a.open_shell,
-                              open_shell_scatter=a.open_shell_scatter,
+                              open_shell_scatter=a.open_shell_scatter, seal_leaks=not a.no_seal_leaks,
                               cleanup_scope=a.cleanup_scope, min_region_points=a.min_region_points,
                               cleanup_fraction=a.cleanup_fraction, mu=a.mu, tol=a.seg_tol, max_iter=a.max_iter,
                               stable_iter=a.stable_iter, init=a.init)

@@ -170,14 +170,14 @@ def sealed_solid(
     return None, None
 
 
-def enclosed_solid(mask: np.ndarray, small: float = SMALL_ENCLOSURE) -> Enclosure:
+def enclosed_solid(mask: np.ndarray, small: float = SMALL_ENCLOSURE, seal: bool = True) -> Enclosure:
     """The solid Ω encloses: :func:`solid_of_shell`, or where that is below ``small`` × Ω (a leaky
-    shell, or a thin wall), :func:`sealed_solid` when it seals it."""
+    shell, or a thin wall) and ``seal`` is true, :func:`sealed_solid` when it seals it."""
     mask = np.asarray(mask, dtype=bool)
     n = max(int(np.count_nonzero(mask)), 1)
     solid = solid_of_shell(mask)
     fraction = 0.0 if solid is None else float(np.count_nonzero(solid & ~mask)) / n
-    if fraction < small:
+    if seal and fraction < small:
         sealed, radius = sealed_solid(mask)
         if sealed is not None:
             return Enclosure(sealed, float(np.count_nonzero(sealed & ~mask)) / n, radius)

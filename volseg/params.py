@@ -297,6 +297,13 @@ class SegmentationParams(_Model):
         "open_shell_scatter (noise fills thin walls), else 'skip' (a clean open surface).  See "
         "docs/method.md §6–7.",
     )
+    seal_leaks: bool = Field(
+        True,
+        description="Where Ω encloses less than 2 % of its own nodes (a closed surface whose scan has holes, "
+        "or a thin wall): roll balls of 2–12 grid spacings in from outside and take what the smallest that "
+        "does not pass the holes cannot reach, when it is large, as the enclosed solid (docs/method.md §6); "
+        "false = the solid is only what Ω itself encloses.",
+    )
     open_shell_scatter: float = Field(
         0.5,
         ge=0,

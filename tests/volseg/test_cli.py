@@ -148,11 +148,13 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     """The Stanford bunny at its second resolution (``../shared/data``): the automatic partition had a
     region of 1 point (and 15 points the smallest other); now every label of the PLY that plyfile reads
     back holds at least 8 points, the summary line says one region was merged, and with
-    ``--min-region-points 0`` the 1-point region is back; ``--regions 64`` gives 64 such labels."""
+    ``--min-region-points 0`` the 1-point region is back; ``--regions 64`` gives 64 such labels.  (All with
+    ``--no-seal-leaks``, the shell as it was: sealed, the bunny's partition has no such region.)"""
     bunny = shared_path("models", "bunny_stanford", "bun_zipper_res2.ply")
     out = tmp_path / "bunny.ply"
     eig = tmp_path / "eig"
-    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "auto", "--eigen-out", str(eig))
+    r = _volseg("segment", str(bunny), "-o", str(out), "--regions", "auto", "--eigen-out", str(eig),
+                "--no-seal-leaks")
     assert r.returncode == 0, r.stderr
     assert "1 region of fewer than 8 points merged into its neighbour" in r.stdout, r.stdout
     labels = np.asarray(plyfile.PlyData.read(str(out))["vertex"]["label"])
@@ -161,7 +163,7 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     assert f"{counts.size} regions (" in r.stdout
     kept = tmp_path / "kept.ply"
     r = _volseg("segment", str(bunny), "-o", str(kept), "--regions", "auto", "--min-region-points", "0",
-                "--eigen-dir", str(eig))
+                "--eigen-dir", str(eig), "--no-seal-leaks")
     assert r.returncode == 0, r.stderr
     assert "merged into" not in r.stdout, r.stdout
     old = np.bincount(np.asarray(plyfile.PlyData.read(str(kept))["vertex"]["label"]))
@@ -169,7 +171,7 @@ def test_segment_merges_a_region_of_one_point_on_the_bunny_and_says_so(tmp_path)
     # the largest K: the deeper partition gives 54 regions, the hierarchy's 64 hold 8 of fewer than
     # 8 points, which are merged and split back — 64 labels in the PLY, none of fewer than 8 points
     most = tmp_path / "most.ply"
-    r = _volseg("segment", str(bunny), "-o", str(most), "--regions", "64", "--eigen-dir", str(eig))
+    r = _volseg("segment", str(bunny), "-o", str(most), "--regions", "64", "--eigen-dir", str(eig), "--no-seal-leaks")
     assert r.returncode == 0, r.stderr
     assert "8 regions split back to reach K" in r.stdout, r.stdout
     many = np.bincount(np.asarray(plyfile.PlyData.read(str(most))["vertex"]["label"]))
@@ -223,8 +225,9 @@ def test_the_split_back_has_another_go_when_the_clean_up_takes_a_region_it_made(
     clean-up after it leaves one new region below 100 points, and the merge of small regions takes it.
     That used to end there with 22 regions and the claim that no region could be split further — with
     a region of 689 points left whole.  Now the split back goes again (at most three rounds): 23
-    regions, each one connected piece of at least 100 points, and no warning of a short K."""
-    r, points, labels = _segment_bunny(tmp_path, "--regions", "23", "--min-region-points", "100")
+    regions, each one connected piece of at least 100 points, and no warning of a short K.  (With
+    ``--no-seal-leaks``, the bunny's shell as it was, where the case arises.)"""
+    r, points, labels = _segment_bunny(tmp_path, "--regions", "23", "--min-region-points", "100", "--no-seal-leaks")
     counts = np.bincount(labels)
     assert counts.size == 23 and counts.min() >= 100, counts
     assert _pieces_per_label(points, labels).tolist() == [1] * 23

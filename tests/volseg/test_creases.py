@@ -65,6 +65,7 @@ def test_a_shell_with_a_hole_is_sealed_by_the_smallest_ball_that_does_not_pass_i
     found = C.enclosed_solid(holed)
     assert found.sealed_radius in (4, 6) and found.solid is not None
     assert C.sealed_solid(holed, radii=(2, 3)) == (None, None)
+    assert C.enclosed_solid(holed, seal=False) == C.Enclosure(None, 0.0)  # SegmentationParams.seal_leaks off
     assert found.solid.sum() == pytest.approx(4 / 3 * np.pi * 12**3, rel=0.08)
     assert not found.solid[r > 13.6].any() and found.solid[(r < 10) & (z < 6)].all()
     assert found.fraction == pytest.approx(np.count_nonzero(found.solid & ~holed) / holed.sum())

@@ -976,12 +976,14 @@ def test_the_split_back_goes_again_when_the_merge_takes_a_region_it_made_and_say
     it.  The split back used to stop there, 32 regions for K = 35 and 36, with the claim that no
     region could be split further.  Now it goes again (at most three rounds): K = 35 is reached, each
     region of at least 8 points; K = 36 comes out 34, and the reason is the one that stopped it — in
-    its last round no region could be split, not the merge."""
+    its last round no region could be split, not the merge.  (With its leaky shell as it was, not
+    sealed, ``seal_leaks`` off: sealed, the partitions differ and the case does not arise.)"""
     from volseg.evaluate import BENCHMARK_SEGMENTATION, BenchmarkConfig, StageCache, _stages, load_models
 
     model = load_models(shared_path("psb"), ["353"])[0]
     dens, eig, _ = _stages(model.mesh.vertices, BenchmarkConfig(), StageCache(tmp_path / "cache"))
-    reached, short = segment_eigenfunctions_many(dens, eig, BENCHMARK_SEGMENTATION, [35, 36])
+    params = BENCHMARK_SEGMENTATION.model_copy(update={"seal_leaks": False})
+    reached, short = segment_eigenfunctions_many(dens, eig, params, [35, 36])
     counts = np.bincount(reached.labels)
     assert reached.stats["regions_found"] == 35 == counts.size and counts.min() >= 8, counts
     assert reached.stats["regions_short"] is None
@@ -1053,7 +1055,7 @@ def test_a_k_the_paper_algorithm_falls_short_of_says_so_and_why(tmp_path, caplog
 def test_surface_samples_make_a_bearing_one_solid_and_score_its_vertices(tmp_path):
     """Bearing 353: CAD rings of vertices joined by long triangles, so Ω of the vertices falls into
     pieces and their labels into hundreds of segments.  With the points a mesh upload adds on the
-    faces (``--surface-samples``) the shell encloses its solid and the scores of the vertices' labels
+    faces (``--surface-samples``) the shell encloses its solid (the vertices' own only once sealed) and the scores of the vertices' labels
     come near the human ones; the dense meshes are left as they are (Glasses 52: no sample)."""
     from volseg.cli import main
     from volseg.evaluate import BenchmarkConfig, StageCache, benchmark_points, evaluate_model, load_models
@@ -1065,7 +1067,10 @@ def test_surface_samples_make_a_bearing_one_solid_and_score_its_vertices(tmp_pat
     plain = evaluate_model(bearing, BenchmarkConfig(protocols=("auto",)), cache)
     assert sampled["surface_samples"] > 10 * bearing.mesh.n_vertices and plain["surface_samples"] == 0
     assert sampled["points"] == plain["points"] == bearing.mesh.n_vertices  # scored at the vertices
-    assert sampled["auto"]["thickness"]["enclosed"] and not plain["auto"]["thickness"]["enclosed"]
+    # the vertices' shell leaks between the rings; a ball of two spacings seals it (docs/method.md §6), the
+    # sampled faces' shell encloses its solid itself
+    assert sampled["auto"]["thickness"]["enclosed"] and "sealed_radius" not in sampled["auto"]["thickness"]
+    assert plain["auto"]["thickness"]["sealed_radius"] == 2
     assert plain["auto"]["segments"] > 300 and sampled["auto"]["segments"] < 100
     s, p = sampled["auto"]["metrics"], plain["auto"]["metrics"]
     assert s["RI_error"] < 0.15 < 0.35 < p["RI_error"] and s["HD"] < 0.2 < 0.3 < p["HD"], (s, p)

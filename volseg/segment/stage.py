@@ -83,10 +83,11 @@ def _mode_weights(eigenvalues: np.ndarray, modes: Sequence[int], weighting: str)
 class _StageContext:
     """What every segmentation of one (density, eigen) pair shares: Ω, the node order, the point map."""
 
-    def __init__(self, dens, eig):
+    def __init__(self, dens, eig, seal_leaks: bool = True):
         from scipy.spatial import cKDTree
 
         self.dens, self.eig = dens, eig
+        self.seal_leaks = bool(seal_leaks)  # SegmentationParams.seal_leaks: one value for every request
         grid = eig.grid
         self.omega_index = np.asarray(eig.omega_index, dtype=np.int64)
         if self.omega_index.size == 0:
@@ -154,7 +155,7 @@ class _StageContext:
     @cached_property
     def enclosure(self) -> Enclosure:
         """:func:`enclosed_solid` of Ω (a leaky shell sealed); a small enclosure left is warned of once."""
-        found = enclosed_solid(self.mask)
+        found = enclosed_solid(self.mask, seal=self.seal_leaks)
         if found.solid is not None and found.sealed_radius is None and found.fraction < SMALL_ENCLOSURE:
             log.warning("Ω encloses only %.3g %% of its own nodes: a thin wall, or a closed surface whose shell "
                         "leaks through holes too wide for the balls that seal one; the thickness channel then "
@@ -701,7 +702,7 @@ def segment_eigenfunctions_many(
     list of SegmentationResult, one per entry of ``regions``.
     """
     report = progress if progress is not None else (lambda f, m: None)
-    ctx = _StageContext(dens, eig)
+    ctx = _StageContext(dens, eig, seal_leaks=params.seal_leaks)
     requests = [params.model_copy(update={"regions": r}) for r in regions]
     results: list = [None] * len(requests)
     groups: dict[tuple, list[int]] = {}
