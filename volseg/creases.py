@@ -3,9 +3,10 @@
 The volumetric pipeline knows Ω, a shell a few grid spacings thick around the points, but not
 which side of it is the inside.  :func:`solid_of_shell` reads that from Ω itself (what the
 outside cannot reach), :func:`enclosed_solid` also where a scan's holes make the shell leak
-(:func:`sealed_solid`: a closing that plugs them), :func:`outward_normals` turns the points' PCA normals to point away
-from it, and the angular distance of Katz & Tal (2003) between neighbouring normals — large
-across a crease, larger across a concave one — gives
+(:func:`sealed_solid`: the inside that a ball too large for the holes cannot reach),
+:func:`outward_normals` turns the points' PCA normals to point away from it, and the angular
+distance of Katz & Tal (2003) between neighbouring normals — large across a crease, larger
+across a concave one — gives
 
 * :func:`crease_capacities`: the cost of cutting each edge of a neighbourhood graph, low
   across concave creases (the boundary refinement of :mod:`volseg.segment`, on the grid graph
@@ -56,7 +57,7 @@ class Enclosure:
     fraction : float
         The enclosed nodes that are not in Ω, as a share of Ω's nodes (0 when nothing).
     sealed_radius : int or None
-        The radius (grid spacings) of the closing that sealed a leaky shell, None when the
+        The radius (grid spacings) of the ball that sealed a leaky shell, None when the
         solid is Ω's own.
     """
 
