@@ -70,8 +70,26 @@ def test_a_shell_with_a_hole_is_sealed_by_the_smallest_ball_that_does_not_pass_i
     assert not found.solid[r > 13.6].any() and found.solid[(r < 10) & (z < 6)].all()
     assert found.fraction == pytest.approx(np.count_nonzero(found.solid & ~holed) / holed.sum())
     x, y, z, r = _ball_grid(61)
-    wide = (np.abs(r - 20) <= 1.5) & (z < 8)  # opening radius √(20² − 8²) ≈ 18.3 > the largest closing, 12
+    wide = (np.abs(r - 20) <= 1.5) & (z < 8)  # opening radius √(20² − 8²) ≈ 18.3: the largest ball, 12, passes
     assert C.enclosed_solid(wide) == C.Enclosure(None, 0.0)
+
+
+def test_a_cavity_smaller_than_the_narrow_gaps_beside_it_is_not_sealed():
+    """The second half of the rule: the inside must be at least SEAL_MIN_GAIN × the narrow gaps no ball
+    enters either.  The holed sphere alone is sealed (an inside of about 4,900 nodes); beside two plates
+    two spacings apart, whose gap (2,592 nodes) outweighs a quarter of that inside, it is not — at any
+    radius; with the gain asked for lowered to 1 it is sealed again, at the radius of the sphere alone
+    and with the same solid."""
+    grid = np.zeros((41, 41, 100), dtype=bool)
+    x, y, z, r = _ball_grid()
+    grid[:, :, :41] = (np.abs(r - 12) <= 1.5) & (z < 10.5)
+    alone, radius = C.sealed_solid(grid)
+    assert alone is not None and radius in (4, 6)
+    for k in range(2):  # plates at z = 50 and 53: a gap of two layers between them
+        grid[2:40, 2:40, 50 + 3 * k] = True
+    assert C.sealed_solid(grid) == (None, None)
+    beside, again = C.sealed_solid(grid, min_gain=1.0)
+    assert again == radius and np.array_equal(beside[:, :, :41], alone[:, :, :41])
 
 
 def test_a_closed_shell_is_its_own_solid_and_thin_walls_are_not_sealed():
