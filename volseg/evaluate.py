@@ -697,9 +697,14 @@ def run_benchmark(
     tasks = [(str(root), mid, config, None if cache_dir is None else str(cache_dir)) for mid in ids]
     records: list[dict] = []
     if jobs > 1 and len(tasks) > 1:
+        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        # Spawned, not forked: a fork copies the parent's locks as they are at that instant, and a
+        # parent with threads (a pytest-xdist worker's I/O thread, a BLAS pool, a log handler) can
+        # leave one held in the child, which then waits for ever.
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
             for rec in pool.map(_evaluate_one, tasks):
                 records.append(rec)
                 if progress is not None:

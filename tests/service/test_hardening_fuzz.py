@@ -452,6 +452,7 @@ def test_schemathesis_stateful_links_no_server_errors(fuzz_service, tmp_path):
 
 
 @pytest.mark.long
+@pytest.mark.timeout(0)  # hours by design (docs/hardening.md)
 @pytest.mark.skipif(not LONG, reason="long run: VOLSEG_LONG=1")
 def test_schemathesis_every_phase_both_modes_long(fuzz_service, tmp_path):
     n = int(os.environ.get("VOLSEG_FUZZ_LONG_EXAMPLES", "300"))

@@ -479,6 +479,29 @@ def test_benchmark_rerun_uses_the_cache(glasses_and_hand):
     assert rec["seconds"]["stages"] < 5
 
 
+def test_parallel_models_run_in_fresh_processes_and_score_as_in_one(glasses_and_hand, monkeypatch):
+    """--jobs > 1 spawns its processes rather than forking them: a fork copies the parent as it is (its
+    threads' locks held, as in the CI run of 2026-12-24 that hung in the 38-model figure check under a
+    pytest-xdist worker), a spawned process imports volseg afresh. Seen here: a parent whose
+    ``evaluate_model`` is broken still gets the real scores back from its two processes."""
+    import volseg.evaluate as ev
+
+    psb, cache, first = glasses_and_hand
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the parent's state reached a child")
+
+    monkeypatch.setattr(ev, "evaluate_model", broken)
+    assert "error" in ev.run_benchmark(psb, ev.BenchmarkConfig(), ids=["52"], cache_dir=cache)["models"][0]
+    both = ev.run_benchmark(psb, ev.BenchmarkConfig(), ids=["52", "200"], cache_dir=cache, jobs=2)
+    assert [m["model_id"] for m in both["models"]] == ["52", "200"]
+    for rec, alone in zip(both["models"], first["models"]):
+        assert "error" not in rec, rec
+        for key in ("metrics", "regions", "parts", "segments", "region_points"):
+            assert rec["auto"][key] == alone["auto"][key], key
+        assert rec["by-segmentation"]["metrics"] == alone["by-segmentation"]["metrics"]
+
+
 def test_evaluate_command_line(glasses_and_hand, tmp_path, capsys):
     from volseg.cli import main
 
