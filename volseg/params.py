@@ -570,7 +570,9 @@ def stage_key(*parts: str) -> str:
 #: segmentation 11: stats.regions_short (why a given K came out with fewer regions), so that a stored
 #: result that fell short says so rather than reading as one that did not; and the split back to K
 #: tries the median cut where no region has a two-means cut (volseg.segment.split_regions_to_k).
-STAGE_REVISIONS = {"grid": "1", "eigen": "3", "segmentation": "11"}
+#: eigen 4: the crease conductivity orients its normals with a leaky shell's sealed solid
+#: (volseg.creases.enclosed_solid), where before it saw the shell's few enclosed nodes.
+STAGE_REVISIONS = {"grid": "1", "eigen": "4", "segmentation": "11"}
 
 
 def grid_key(cloud_id: str, density: DensityParams, grid: GridParams) -> str:

@@ -502,6 +502,19 @@ def test_parallel_models_run_in_fresh_processes_and_score_as_in_one(glasses_and_
         assert rec["by-segmentation"]["metrics"] == alone["by-segmentation"]["metrics"]
 
 
+def test_a_stage_cached_by_another_revision_of_its_numerics_is_computed_again(glasses_and_hand, monkeypatch):
+    """The eigen key hashes STAGE_REVISIONS['eigen'], so a cache (or a service's store) filled by a version
+    whose eigen stage gave other results is not read as this one's."""
+    import volseg.params as params
+    from volseg.evaluate import BenchmarkConfig, run_benchmark
+
+    psb, cache, first = glasses_and_hand
+    monkeypatch.setitem(params.STAGE_REVISIONS, "eigen", params.STAGE_REVISIONS["eigen"] + "-next")
+    rec = run_benchmark(psb, BenchmarkConfig(protocols=("auto",)), ids=["52"], cache_dir=cache)["models"][0]
+    assert not rec["eigen"]["cached"] and rec["eigen"]["key"] != first["models"][0]["eigen"]["key"]
+    assert rec["auto"]["metrics"] == first["models"][0]["auto"]["metrics"]  # the same numerics, computed again
+
+
 def test_evaluate_command_line(glasses_and_hand, tmp_path, capsys):
     from volseg.cli import main
 
