@@ -1,6 +1,7 @@
 """What the thickness channel costs: both measures and the automatic segmentation with and without it.
 
     python benchmarks/bench_thickness.py [--repeat 3] [--models dumbbell bunny-res2 bunny horse]
+        [--distance-backend auto|scipy]
 
 For each cloud: density and eigen stage with the defaults (not timed), then the solid Ω encloses
 (:func:`volseg.creases.enclosed_solid`: where the shell leaks, the balls that seal it, with the
@@ -8,7 +9,8 @@ radius that did), the local thickness of
 the filled shape (:func:`volseg.thickness.local_thickness`, the default measure), the shape
 diameter of the solid Ω bounds (:func:`volseg.thickness.shape_diameter`; the solid and normals
 are computed before the clock starts) and ``compute_segmentation(regions='auto')`` with the
-default ``thickness_weight`` and with 0, and ``regions=5`` by recursive splits from the automatic
+default ``thickness_weight`` and with 0 (the distance transforms by ``edt`` where it is installed, or
+by scipy with ``--distance-backend scipy``: :mod:`volseg.distance`), and ``regions=5`` by recursive splits from the automatic
 partition (``fixed_k='from-auto'``, the default) and from the hierarchy (``'hierarchy'``).  Fastest
 of ``--repeat`` runs.  The figures are in
 docs/benchmarks.md and docs/method.md §6.
@@ -56,7 +58,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", nargs="*", default=list(CLOUDS))
+    ap.add_argument("--distance-backend", choices=("auto", "scipy"), default="auto",
+                    help="scipy: every distance transform by scipy.ndimage, as before volseg.distance")
     a = ap.parse_args()
+    if a.distance_backend == "scipy":
+        import volseg.distance
+
+        volseg.distance._edt = None  # the fallback of an install without edt
     logging.basicConfig(level=logging.WARNING)
     print("| cloud | points | nodes of Ω | grid nodes | solid s (sealed at r) | local thickness s | rays "
           "| shape diameter s | auto segmentation s | without thickness s | regions (with / without) "

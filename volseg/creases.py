@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .distance import distance_to_background
+
 log = logging.getLogger(__name__)
 
 
@@ -78,10 +80,8 @@ def _unreachable(mask: np.ndarray) -> np.ndarray:
 
 def _with_inner_half(inside: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``inside`` and the nodes of Ω nearer to it than to the outside (the shell's inner half)."""
-    from scipy import ndimage
-
     outside = ~mask & ~inside
-    nearer_inside = ndimage.distance_transform_edt(~inside) < ndimage.distance_transform_edt(~outside)
+    nearer_inside = distance_to_background(~inside) < distance_to_background(~outside)
     return inside | (mask & nearer_inside)
 
 
@@ -153,11 +153,11 @@ def sealed_solid(
     pad = int(max(radii)) + 1  # the border must be free for the largest ball's centres
     padded = np.pad(mask, pad)
     inner = tuple(slice(pad, -pad) for _ in range(3))
-    clearance = ndimage.distance_transform_edt(~padded)
+    clearance = distance_to_background(~padded)
     for r in radii:
         centres = clearance > r
         rolled = ~_unreachable(~centres) & centres  # the centres the border reaches
-        swept = ndimage.distance_transform_edt(~rolled) <= r
+        swept = distance_to_background(~rolled) <= r
         rest = ~padded & ~swept
         pieces, _ = ndimage.label(rest)
         cavities = np.unique(pieces[centres & ~rolled])

@@ -45,6 +45,8 @@ import logging
 
 import numpy as np
 
+from .distance import distance_to_background
+
 log = logging.getLogger(__name__)
 
 
@@ -86,10 +88,8 @@ def local_thickness(shape: np.ndarray, level_factor: float = 1.05) -> np.ndarray
     level's transform runs on the bounding box of the centres grown by f r, and a level
     with the same centres as the next one is skipped (the next reaches more, with a larger
     value).  Cost (``benchmarks/bench_thickness.py``): one distance transform per level
-    kept, at most log(d_max) / log f of them.
+    kept, at most log(d_max) / log f of them (:func:`volseg.distance.distance_to_background`).
     """
-    from scipy import ndimage
-
     shape = np.asarray(shape, dtype=bool)
     factor = float(level_factor)
     if factor <= 1.0:
@@ -102,7 +102,7 @@ def local_thickness(shape: np.ndarray, level_factor: float = 1.05) -> np.ndarray
     where = np.nonzero(shape)
     crop = tuple(slice(max(int(i.min()) - 1, 0), min(int(i.max()) + 2, n)) for i, n in zip(where, shape.shape))
     shape = shape[crop]
-    depth = ndimage.distance_transform_edt(shape)
+    depth = distance_to_background(shape)
     radius = np.zeros(shape.shape)
     values = np.unique(depth[shape])  # the distances that occur (square roots of integers)
     r = 1.0
@@ -122,7 +122,7 @@ def local_thickness(shape: np.ndarray, level_factor: float = 1.05) -> np.ndarray
         lo = [max(int(i.min()) - pad, 0) for i in idx]
         hi = [min(int(i.max()) + pad + 1, n) for i, n in zip(idx, shape.shape)]
         box = tuple(slice(a, b) for a, b in zip(lo, hi))
-        reached = (ndimage.distance_transform_edt(~centres[box]) <= grow) & shape[box]
+        reached = (distance_to_background(~centres[box]) <= grow) & shape[box]
         radius[box][reached] = r  # levels rise, so the last level reaching a node is its largest
         r = nxt
     result[crop] = 2.0 * radius
@@ -196,8 +196,6 @@ def shape_diameter(
     nodes of Ω, 717,241 rays) 0.53 s (``benchmarks/bench_thickness.py``); the plain march
     took 8.1 s, and 17.2 s with ``scipy.ndimage.map_coordinates`` for the look-ups.
     """
-    from scipy import ndimage
-
     start = np.stack(np.nonzero(mask), axis=1).astype(np.float64)
     n = start.shape[0]
     normals = np.array(normals, dtype=np.float64)
@@ -212,8 +210,8 @@ def shape_diameter(
     # distance from each node to the nearest node of the other kind (solid / not solid): every
     # sample point within that distance less √3 (two roundings to the nearest node) has the
     # same kind, so a ray may skip those samples — the result is that of the plain march
-    clearance = np.where(solid, ndimage.distance_transform_edt(solid),
-                         ndimage.distance_transform_edt(~solid)).ravel() - np.sqrt(3.0)
+    clearance = np.where(solid, distance_to_background(solid),
+                         distance_to_background(~solid)).ravel() - np.sqrt(3.0)
     n_rays = origin.shape[0]
     chord = np.full(n_rays, np.nan)
     entered_at = np.full(n_rays, np.nan)
