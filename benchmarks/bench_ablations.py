@@ -6,7 +6,7 @@
 Every row is ``volseg evaluate``'s harness (both protocols unless ``--protocol`` says otherwise)
 with the defaults but for one setting: the mode rule (``modes``, ``mode_weighting``), the
 automatic K (``split_threshold``, ``max_regions``), and each later stage switched off in turn
-(the thickness channel, the boundaries on creases, the part merge, the sub-parts, the
+(the thickness channel, the sealing of leaky shells, the boundaries on creases, the part merge, the sub-parts, the
 coherent-parts clean-up, a given K from the automatic partition).  The density and eigen stages
 are the main run's, from the stage cache, so from a warm cache a row costs only the
 segmentations and the scoring (about 40 s on 2 cores; the first row fills an empty cache,
@@ -51,6 +51,7 @@ VARIANTS: dict[str, dict] = {
     "thickness weight 2": {"thickness_weight": 2.0},
     "thickness weight 4": {"thickness_weight": 4.0},
     "no thickness channel": {"thickness_weight": 0.0},
+    "leaky shells not sealed": {"seal_leaks": False},
     "open shell as filled": {"open_shell": "as-filled"},
     "no boundaries on creases": {"refine": False},
     "no part merge": {"part_merge": False},
