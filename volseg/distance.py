@@ -8,7 +8,7 @@ most of their time in distance transforms.  :func:`distance_to_background` compu
 *squared* distances, integers that float32 holds exactly below 2**24, and their square roots in
 float64 are then the very numbers scipy returns (IEEE square roots are correctly rounded, and the
 nearest background node's distance does not depend on which of several equally near ones is
-found).  It is about five times faster on one core (``benchmarks/bench_thickness.py``).  scipy
+found).  It is two to five times faster on one core (``benchmarks/bench_thickness.py``).  scipy
 serves where ``edt`` is missing, where a distance could reach 4096 grid spacings (the squares would
 leave float32's exact integers) and where the mask has no background node (scipy then measures to
 something of its own; ``edt`` returns infinity) — so the result never depends on the backend.
