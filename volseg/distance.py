@@ -16,11 +16,7 @@ something of its own; ``edt`` returns infinity) — so the result never depends 
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
-
-log = logging.getLogger(__name__)
 
 #: Squared distances float32 holds exactly (every integer up to 2**24).
 _EXACT_SQUARED = 2**24
